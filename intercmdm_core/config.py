@@ -1,0 +1,201 @@
+"""One config for the whole model: VAE, DiT, text encoder and sampler.
+
+Every piece is a plain dataclass; `InterCMDMConfig` bundles them and round-trips through JSON.
+The JSON travels with every checkpoint (see `checkpoint.py`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+FPS = 30                 # every motion in this project is 30 fps
+FRAMES_PER_LATENT = 4    # the VAE's temporal downsampling
+FEATURE_DIM = 262        # InterHuman per-person features
+
+
+@dataclass
+class VAEConfig:
+    """Causal temporal motion VAE (supplement A.1)."""
+    in_dim: int = FEATURE_DIM
+    latent_dim: int = 64          # d_z
+    width: int = 512              # channels of every conv
+    kernel_size: int = 3
+    downsample: int = 4           # two stride-2 stages
+    kl_weight: float = 1e-4       # lambda_KL (lambda_rec = 1)
+
+    @classmethod
+    def base(cls) -> "VAEConfig":
+        return cls()
+
+    @classmethod
+    def demo(cls) -> "VAEConfig":
+        return cls(width=192)
+
+    @classmethod
+    def tiny(cls) -> "VAEConfig":
+        return cls(width=32, latent_dim=16)
+
+
+@dataclass
+class DiTConfig:
+    """DS-Causal-DiT (supplement A.2/A.3). `base()` is the paper's Base: 76.5M parameters."""
+    latent_dim: int = 64          # d_z, must equal VAEConfig.latent_dim
+    hidden: int = 512
+    layers: int = 8
+    heads: int = 4
+    ffn_mult: int = 2             # FFN d -> 2d -> d (what the paper's parameter counts pin down)
+    block_size: int = 3           # B latent steps per block (= 12 frames)
+    text_dim: int = 768           # width of the text encoder's word tokens
+    separate_weights: bool = True  # per-person weights (the paper's choice)
+    freq_dim: int = 256           # sinusoidal embedding width of the noise level
+    rope_base: float = 10000.0
+    cond_dropout: float = 0.1     # probability of dropping the text during training (for CFG)
+
+    @classmethod
+    def base(cls) -> "DiTConfig":
+        return cls()
+
+    @classmethod
+    def demo(cls) -> "DiTConfig":
+        return cls(hidden=256, layers=4, heads=4, text_dim=384)
+
+    @classmethod
+    def tiny(cls) -> "DiTConfig":
+        return cls(latent_dim=16, hidden=32, layers=2, heads=2, text_dim=16, freq_dim=32)
+
+
+@dataclass
+class TextConfig:
+    """Which text encoder produces the word-level tokens (see `text.py`)."""
+    kind: str = "distilbert"      # distilbert | minilm | random
+    max_tokens: int = 32
+    model_path: str | None = None  # local folder for DistilBERT weights
+    dim: int = 768                # output width; must equal DiTConfig.text_dim
+
+    @classmethod
+    def base(cls) -> "TextConfig":
+        return cls()
+
+    @classmethod
+    def demo(cls) -> "TextConfig":
+        return cls(kind="minilm", dim=384)
+
+    @classmethod
+    def tiny(cls) -> "TextConfig":
+        return cls(kind="random", dim=16, max_tokens=12)
+
+
+@dataclass
+class SamplerConfig:
+    """Block-wise flow-matching sampler with the pyramid schedule (section 3.4, A.2)."""
+    steps: int = 50               # Euler steps each block takes from noise to clean
+    stagger: int = 2              # s: block b starts s steps after block b-1
+    cfg_scale: float = 3.0
+    window_blocks: int = 25       # attended context: 25 blocks = 75 tokens = 300 frames (trained length)
+    shift: float = 1.0            # time-shift of the flow schedule (1 = uniform steps)
+
+    @classmethod
+    def base(cls) -> "SamplerConfig":
+        return cls()
+
+    @classmethod
+    def demo(cls) -> "SamplerConfig":
+        return cls(steps=20, cfg_scale=2.0)
+
+    @classmethod
+    def tiny(cls) -> "SamplerConfig":
+        return cls(steps=4, stagger=1, cfg_scale=2.0, window_blocks=6)
+
+
+@dataclass
+class TrainConfig:
+    """Block-wise flow-matching objective (section 3.4) and training defaults (SPEC section 1)."""
+    mask_probs: tuple = (0.6, 0.2, 0.1, 0.1)   # simultaneous, reactive, leader_follower, independent
+    delta_min: int = 10
+    delta_max: int = 30
+    swap_prob: float = 0.5
+    seq_frames: int = 300          # clip or pad (InterHuman 300, Inter-X 156)
+    lr: float = 1e-4
+    batch_size: int = 64
+    epochs: int = 500
+    vae_lr: float = 2e-4
+    vae_batch_size: int = 256
+    vae_epochs: int = 50
+    vae_clip_frames: int = 64
+    vae_clip_stride: int = 10
+    grad_clip: float = 1.0
+
+
+_SECTIONS = {"vae": VAEConfig, "dit": DiTConfig, "text": TextConfig, "sampler": SamplerConfig,
+             "train": TrainConfig}
+
+
+@dataclass
+class InterCMDMConfig:
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    dit: DiTConfig = field(default_factory=DiTConfig)
+    text: TextConfig = field(default_factory=TextConfig)
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    @classmethod
+    def preset(cls, name: str) -> "InterCMDMConfig":
+        if name not in ("base", "demo", "tiny"):
+            raise ValueError(f"preset: unknown preset {name!r}; choose base, demo or tiny")
+        cfg = cls(vae=getattr(VAEConfig, name)(), dit=getattr(DiTConfig, name)(),
+                  text=getattr(TextConfig, name)(), sampler=getattr(SamplerConfig, name)())
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        if self.vae.latent_dim != self.dit.latent_dim:
+            raise ValueError(f"config: vae.latent_dim={self.vae.latent_dim} != dit.latent_dim={self.dit.latent_dim}")
+        if self.text.dim != self.dit.text_dim:
+            raise ValueError(f"config: text.dim={self.text.dim} != dit.text_dim={self.dit.text_dim}")
+        if self.dit.hidden % self.dit.heads or (self.dit.hidden // self.dit.heads) % 2:
+            raise ValueError("config: dit.hidden must split into heads of even width (RoPE)")
+        if self.vae.downsample != FRAMES_PER_LATENT:
+            raise ValueError("config: vae.downsample must be 4")
+
+    @property
+    def block_frames(self) -> int:
+        return self.dit.block_size * FRAMES_PER_LATENT
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "InterCMDMConfig":
+        if not isinstance(data, dict):
+            raise ValueError("config: expected a JSON object")
+        kwargs = {}
+        for name, klass in _SECTIONS.items():
+            section = data.get(name, {})
+            if not isinstance(section, dict):
+                raise ValueError(f"config: section {name!r} must be an object")
+            known = {f.name for f in fields(klass)}
+            unknown = set(section) - known
+            if unknown:
+                raise ValueError(f"config: unknown keys in {name!r}: {sorted(unknown)}")
+            values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in section.items()}
+            kwargs[name] = klass(**values)
+        cfg = cls(**kwargs)
+        cfg.validate()
+        return cfg
+
+    @classmethod
+    def from_json(cls, text: str) -> "InterCMDMConfig":
+        return cls.from_dict(json.loads(text))
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_json())
+
+    @classmethod
+    def load(cls, path: str | Path) -> "InterCMDMConfig":
+        return cls.from_json(Path(path).read_text())
