@@ -1,0 +1,138 @@
+"""Checkpoints: a folder with `model.safetensors` (weights, never pickle) and `config.json`.
+
+    <checkpoint>/config.json        {"config": InterCMDMConfig, "extra": {...}}  (extra: training info,
+                                     latent scale, losses)
+    <checkpoint>/model.safetensors  tensors named "vae.*", "normalizer.*", "dit.*"; the config JSON is
+                                     repeated in the safetensors metadata so a mismatched pair is caught.
+
+A VAE-only checkpoint (from `intercmdm train-vae`) holds no "dit.*" tensors. Every failure raises
+`CheckpointError` with the file and what is wrong.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from .config import InterCMDMConfig
+
+BUNDLED_DEMO = Path(__file__).resolve().parent / "checkpoints" / "demo"
+WEIGHTS = "model.safetensors"
+CONFIG = "config.json"
+
+
+class CheckpointError(ValueError):
+    """A missing, corrupt, truncated or mismatched checkpoint."""
+
+
+def resolve_checkpoint(path: str | Path | None) -> Path:
+    """The checkpoint folder for `path` (a folder, or its model.safetensors); None = bundled demo."""
+    if path is None or str(path) == "":
+        p = BUNDLED_DEMO
+        if not (p / WEIGHTS).is_file():
+            raise CheckpointError(f"{p}: the bundled demo checkpoint is missing; reinstall the package or "
+                                  f"pass --checkpoint")
+        return p
+    p = Path(path).expanduser()
+    if p.is_file() and p.name.endswith(".safetensors"):
+        p = p.parent
+    if not p.exists():
+        raise CheckpointError(f"{p}: no such checkpoint (a folder with {WEIGHTS} and {CONFIG})")
+    if not (p / WEIGHTS).is_file():
+        raise CheckpointError(f"{p}: missing {WEIGHTS}")
+    if not (p / CONFIG).is_file():
+        raise CheckpointError(f"{p}: missing {CONFIG}")
+    return p
+
+
+def save_checkpoint(path: str | Path, config: InterCMDMConfig, tensors: dict[str, torch.Tensor],
+                    extra: dict | None = None) -> Path:
+    p = Path(path)
+    p.mkdir(parents=True, exist_ok=True)
+    cfg_json = config.to_json()
+    payload = {"config": config.to_dict(), "extra": extra or {}}
+    clean = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
+    tmp = p / (WEIGHTS + ".tmp")
+    save_file(clean, str(tmp), metadata={"intercmdm_config": cfg_json})
+    tmp.replace(p / WEIGHTS)
+    (p / CONFIG).write_text(json.dumps(payload, indent=2, sort_keys=True))
+    return p
+
+
+def _header(file: Path) -> dict:
+    try:
+        with open(file, "rb") as f:
+            raw = f.read(8)
+            if len(raw) < 8:
+                raise CheckpointError(f"{file}: truncated (no safetensors header)")
+            n = struct.unpack("<Q", raw)[0]
+            if n > 100_000_000:
+                raise CheckpointError(f"{file}: corrupt safetensors header")
+            head = f.read(n)
+            if len(head) < n:
+                raise CheckpointError(f"{file}: truncated header")
+            return json.loads(head)
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{file}: corrupt safetensors file ({exc})") from None
+
+
+def load_checkpoint(path: str | Path | None) -> tuple[InterCMDMConfig, dict[str, torch.Tensor], dict, Path]:
+    """-> (config, tensors, extra, folder). Validates everything it can before returning."""
+    folder = resolve_checkpoint(path)
+    wfile, cfile = folder / WEIGHTS, folder / CONFIG
+    try:
+        payload = json.loads(cfile.read_text())
+        config = InterCMDMConfig.from_dict(payload["config"])
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{cfile}: not a valid InterCMDM config ({exc})") from None
+    header = _header(wfile)
+    size = wfile.stat().st_size
+    n = struct.unpack("<Q", open(wfile, "rb").read(8))[0]
+    end = max((v["data_offsets"][1] for k, v in header.items() if k != "__metadata__"), default=0)
+    if 8 + n + end > size:
+        raise CheckpointError(f"{wfile}: truncated ({size} bytes, the header promises {8 + n + end})")
+    meta = header.get("__metadata__", {}) or {}
+    if "intercmdm_config" in meta:
+        if InterCMDMConfig.from_json(meta["intercmdm_config"]).to_dict() != config.to_dict():
+            raise CheckpointError(f"{folder}: {CONFIG} does not match the config stored in {WEIGHTS}")
+    try:
+        tensors = load_file(str(wfile))
+    except Exception as exc:  # safetensors raises its own error types
+        raise CheckpointError(f"{wfile}: corrupt weights ({exc})") from None
+    return config, tensors, payload.get("extra", {}), folder
+
+
+def load_module_state(module: torch.nn.Module, tensors: dict[str, torch.Tensor], prefix: str, file) -> None:
+    """Load `prefix.*` tensors into module strictly, with a message naming the file and the keys."""
+    sub = {k[len(prefix) + 1:]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
+    if not sub:
+        raise CheckpointError(f"{file}: holds no '{prefix}' weights")
+    own = module.state_dict()
+    missing = sorted(set(own) - set(sub))
+    unexpected = sorted(set(sub) - set(own))
+    if missing or unexpected:
+        raise CheckpointError(f"{file}: '{prefix}' weights do not match the config "
+                              f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
+    bad = [k for k in own if own[k].shape != sub[k].shape]
+    if bad:
+        k = bad[0]
+        raise CheckpointError(f"{file}: '{prefix}.{k}' has shape {tuple(sub[k].shape)}, the config needs "
+                              f"{tuple(own[k].shape)}")
+    module.load_state_dict(sub, strict=True)
+
+
+def prefixed(module: torch.nn.Module, prefix: str) -> dict[str, torch.Tensor]:
+    return {f"{prefix}.{k}": v for k, v in module.state_dict().items()}
+
+
+def model_id(folder: Path) -> str:
+    """A short identity of a checkpoint (hash of its config and weight header)."""
+    h = hashlib.sha1()
+    h.update((folder / CONFIG).read_bytes())
+    with open(folder / WEIGHTS, "rb") as f:
+        h.update(f.read(1 << 16))
+    return h.hexdigest()[:16]

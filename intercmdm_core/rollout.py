@@ -1,0 +1,144 @@
+"""Latent rollout over a caption timeline (section 3.4 "Autoregressive Inference", Table 3).
+
+Generate -> latent -> generate: segments are sampled one after another in latent space, with every
+earlier block kept as clean context (no decode-encode cycle). The caption (and, our addition, the
+mask and delta) switch at segment boundaries. A segment's first block starts only once the previous
+segment is clean, so a run can stop after any segment and continue later from a `RolloutState`
+with exactly the result of one uninterrupted run, for every mask. The attended context is bounded
+by `window_blocks` (the trained 300 frames).
+"""
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+from .sampler import Denoiser, SegmentSpec, sample_segment, uncond_text
+from .timeline import Segment, Timeline
+
+STATE_VERSION = 1
+
+
+@dataclass
+class RolloutState:
+    """Everything needed to continue a rollout: the clean latents so far (DiT space, [2, N*B, d_z]),
+    the seed (the noise of every block derives from it), the position, and what was generated."""
+    latents: torch.Tensor
+    seed: int
+    block_size: int
+    segments: list[dict] = field(default_factory=list)   # resolved segments generated so far
+    boundaries: list[int] = field(default_factory=list)  # start block of each segment, then the end
+    observed: torch.Tensor | None = None                 # reaction mode: [N_obs*B, d_z]
+    observed_person: int | None = None
+    model_id: str = ""
+
+    @property
+    def next_block(self) -> int:
+        return self.latents.shape[1] // self.block_size
+
+    def to_bytes(self) -> bytes:
+        tensors = {"latents": self.latents.detach().cpu().float().contiguous()}
+        if self.observed is not None:
+            tensors["observed"] = self.observed.detach().cpu().float().contiguous()
+        meta = {"version": STATE_VERSION, "seed": self.seed, "block_size": self.block_size,
+                "segments": self.segments, "boundaries": self.boundaries,
+                "observed_person": self.observed_person, "model_id": self.model_id}
+        return st_save(tensors, metadata={"intercmdm_state": json.dumps(meta)})
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> "RolloutState":
+        try:
+            tensors = st_load(data)
+            meta = _read_metadata(data)
+        except Exception as exc:  # safetensors raises several error types on corrupt bytes
+            raise ValueError(f"rollout state: unreadable ({exc})") from None
+        if meta.get("version") != STATE_VERSION or "latents" not in tensors:
+            raise ValueError("rollout state: not an InterCMDM rollout state of a known version")
+        return cls(latents=tensors["latents"], seed=int(meta["seed"]), block_size=int(meta["block_size"]),
+                   segments=list(meta["segments"]), boundaries=list(meta["boundaries"]),
+                   observed=tensors.get("observed"), observed_person=meta.get("observed_person"),
+                   model_id=meta.get("model_id", ""))
+
+    def save(self, path) -> None:
+        with open(path, "wb") as f:
+            f.write(self.to_bytes())
+
+    @classmethod
+    def load(cls, path) -> "RolloutState":
+        with open(path, "rb") as f:
+            return cls.from_bytes(f.read())
+
+
+def _read_metadata(data: bytes) -> dict:
+    n = struct.unpack("<Q", data[:8])[0]
+    header = json.loads(data[8:8 + n])
+    return json.loads(header["__metadata__"]["intercmdm_state"])
+
+
+def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, stagger: int,
+            cfg_scale: float, window_blocks: int, seed: int, shift: float = 1.0,
+            mask: str | None = None, delta: int | None = None, reactor: int | None = None,
+            state: RolloutState | None = None, observed: torch.Tensor | None = None,
+            observed_person: int = 1, model_id: str = "", denoiser_factory: Callable | None = None,
+            on_block: Callable | None = None, on_step: Callable | None = None,
+            should_cancel: Callable | None = None) -> RolloutState:
+    """Run every segment of `timeline` after `state` (or from scratch) and return the new state.
+
+    encode_text(caption) -> (tokens [1, L, d_text], mask [1, L]). observed: reaction mode, the given
+    person's latents for the whole take [N*B, d_z] (DiT space); from a state, the state's own.
+    on_block(abs_block, latents [2, B, d_z]) fires in order as blocks become clean; on_step(done,
+    total) counts iterations over the whole call. The state is updated segment by segment, so after a
+    cancel it holds every completed segment.
+    """
+    bs = model.cfg.block_size
+    d = model.cfg.latent_dim
+    dev = next(model.parameters()).device
+    if state is None:
+        state = RolloutState(latents=torch.zeros(2, 0, d, device=dev), seed=int(seed), block_size=bs,
+                             boundaries=[0], model_id=model_id,
+                             observed=observed, observed_person=observed_person if observed is not None else None)
+    else:
+        if state.block_size != bs or state.latents.shape[-1] != d:
+            raise ValueError("state: was made by a model with another block size or latent width")
+        if model_id and state.model_id and state.model_id != model_id:
+            raise ValueError("state: was made with another checkpoint; extend with the same checkpoint")
+        if observed is not None and state.observed is None:
+            raise ValueError("observed: cannot switch a rollout into reaction mode when extending it")
+        state.latents = state.latents.to(dev)
+    obs = state.observed.to(dev) if state.observed is not None else None
+    resolved = [seg.resolved(mask, delta, reactor) for seg in timeline.segments]
+    counts = [s.num_blocks(bs * 4) for s in resolved]
+    iters = [(c - 1) * stagger + steps for c in counts]
+    total, done_before = sum(iters), 0
+    make = denoiser_factory or (lambda cond, unc, w: Denoiser(model, cond, unc, w))
+    for seg, count, it in zip(resolved, counts, iters):
+        cond = encode_text(seg.text)
+        cond = (cond[0].to(dev), cond[1].to(dev))
+        unc = uncond_text(*cond) if cfg_scale != 1.0 else None
+        denoiser = make(cond, unc, cfg_scale)
+        spec = SegmentSpec(state.next_block, count, seg.mask, seg.delta, seg.reactor, seg.one_way)
+
+        def step_cb(i, _n, base=done_before):
+            if on_step is not None:
+                on_step(base + i, total)
+
+        new = sample_segment(denoiser, state.latents, spec, block_size=bs, latent_dim=d, steps=steps,
+                             stagger=stagger, window_blocks=window_blocks, seed=state.seed, shift=shift,
+                             observed=obs, observed_person=state.observed_person or 1,
+                             on_block=on_block, on_step=step_cb, should_cancel=should_cancel)
+        state.latents = torch.cat([state.latents, new], dim=1)
+        state.segments.append(_segment_dict(seg))
+        state.boundaries.append(state.next_block)
+        done_before += it
+    return state
+
+
+def _segment_dict(seg: Segment) -> dict:
+    return {"text": seg.text, "seconds": seg.seconds, "mask": seg.mask, "delta": seg.delta,
+            "reactor": seg.reactor, "one_way": seg.one_way}
+

@@ -1,0 +1,174 @@
+"""Block-wise flow-matching sampler with the pyramid schedule (section 3.4, supplement A.2).
+
+One call of `sample_segment` generates the blocks of one caption segment after a clean context:
+
+- every block takes exactly `steps` Euler updates along the flow from t = 1 (pure noise) to t = 0;
+- block j of the segment starts `stagger` iterations after block j-1 (the paper: s = 2), so at any
+  iteration a staircase of blocks is in flight, each at its own noise level k_b;
+- the first block of a run starts from pure Gaussian noise (no ground-truth prefix);
+- previous blocks (earlier segments, or finished blocks) are clean context at k = 0;
+- classifier-free guidance: v = v_uncond + w (v_cond - v_uncond), both branches in one batch;
+- reaction mode: the observed person's latents are given, held clean (k = 0 for that person), and only
+  the reactor is updated; the view then reaches ahead so that the reactor sees the observed future.
+
+The view the model sees at each iteration is a window of at most `window_blocks` blocks (the trained
+context, 25 blocks = 300 frames) ending at the front of the staircase (in reaction mode: reaching
+ahead to fill the window), always including every block in flight. Blocks that have not started are
+not fed, except as pure noise ahead of the front in reaction mode. The noise of block b is drawn from
+a generator seeded by (seed, b), so it does not depend on how a run is split into calls.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from .masks import build_mask
+
+
+class GenerationCancelled(RuntimeError):
+    """Raised when `should_cancel()` returned True; blocks finished before that were delivered."""
+
+
+@dataclass
+class SegmentSpec:
+    """What one segment asks of the sampler."""
+    start_block: int            # absolute index of its first block
+    num_blocks: int
+    kind: str = "simultaneous"
+    delta: int | None = None
+    reactor: int = 2
+    one_way: bool = False
+
+
+def flow_schedule(steps: int, shift: float = 1.0) -> torch.Tensor:
+    """Noise levels t_0 = 1 > t_1 > ... > t_steps = 0 ([steps + 1], float64 for exact bookkeeping)."""
+    if steps < 1:
+        raise ValueError(f"steps: must be >= 1, got {steps}")
+    u = 1.0 - torch.arange(steps + 1, dtype=torch.float64) / steps
+    return shift * u / (1.0 + (shift - 1.0) * u)
+
+
+def block_noise(seed: int, block: int, shape, device=None) -> torch.Tensor:
+    """The initial noise of absolute block `block`: [2, B, d_z], independent of the run's split."""
+    gen = torch.Generator().manual_seed((int(seed) * 1_000_003 + int(block) * 7_919) % (2 ** 63 - 1))
+    return torch.randn(shape, generator=gen).to(device)
+
+
+def pyramid_iterations(num_blocks: int, steps: int, stagger: int) -> int:
+    return (num_blocks - 1) * stagger + steps
+
+
+def blocks_in_flight(g: int, num_blocks: int, steps: int, stagger: int) -> list[int]:
+    """Relative blocks updated at iteration g (each has done g - j*stagger < steps updates)."""
+    return [j for j in range(num_blocks) if 0 <= g - j * stagger < steps]
+
+
+class Denoiser:
+    """The model call of one iteration: velocity for a view, with CFG. The uncached reference; the
+    cached engine (`engine.py`) provides the same interface."""
+
+    def __init__(self, model, cond: tuple, uncond: tuple | None, cfg_scale: float):
+        self.model = model
+        self.cond, self.uncond, self.cfg_scale = cond, uncond, cfg_scale
+
+    def __call__(self, z, k, mask, positions):
+        if self.uncond is None or self.cfg_scale == 1.0:
+            return self.model(z, k, *self.cond, mask, positions=positions)
+        text = torch.cat([self.cond[0], self.uncond[0]], dim=0)
+        text_mask = torch.cat([self.cond[1], self.uncond[1]], dim=0)
+        out = self.model(torch.cat([z, z]), torch.cat([k, k]), text, text_mask, mask, positions=positions)
+        v_c, v_u = out.chunk(2)
+        return v_u + self.cfg_scale * (v_c - v_u)
+
+
+def uncond_text(text: torch.Tensor, text_mask: torch.Tensor):
+    """The dropped caption: the same shapes, nothing valid (the DiT's null token remains)."""
+    return torch.zeros_like(text), torch.zeros_like(text_mask, dtype=torch.bool)
+
+
+@torch.no_grad()
+def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec, *, block_size: int,
+                   latent_dim: int, steps: int, stagger: int, window_blocks: int, seed: int,
+                   shift: float = 1.0, observed: torch.Tensor | None = None, observed_person: int = 1,
+                   on_block: Callable | None = None, on_step: Callable | None = None,
+                   should_cancel: Callable | None = None) -> torch.Tensor:
+    """Generate `spec.num_blocks` blocks after `context`.
+
+    context: clean latents [2, start_block*B, d_z] of every earlier block (only the last
+    `window_blocks` are ever read). observed: [N_total*B, d_z] latents of the observed person for the
+    whole take (reaction mode), or None. Returns the new blocks' clean latents [2, n*B, d_z].
+    on_block(abs_block, latents [2, B, d_z]) fires as each block becomes clean; on_step(done, total)
+    after every iteration.
+    """
+    if stagger < 1:
+        raise ValueError(f"stagger: must be >= 1, got {stagger}")
+    if window_blocks < 1:
+        raise ValueError(f"window_blocks: must be >= 1, got {window_blocks}")
+    bs, n, s0 = block_size, spec.num_blocks, spec.start_block
+    dev = context.device
+    if context.shape[1] != s0 * bs:
+        raise ValueError(f"context: holds {context.shape[1]} latent steps, expected {s0 * bs}")
+    reaction = observed is not None
+    obs_p = observed_person - 1
+    total_obs_blocks = observed.shape[0] // bs if reaction else 0
+    if reaction and total_obs_blocks < s0 + n:
+        raise ValueError(f"observed: covers {total_obs_blocks} blocks, the timeline needs {s0 + n}")
+    ts = flow_schedule(steps, shift)
+    x = [block_noise(seed, s0 + j, (2, bs, latent_dim), dev) for j in range(n)]
+    if reaction:
+        for j in range(n):
+            x[j][obs_p] = observed[(s0 + j) * bs:(s0 + j + 1) * bs]
+    done = [0] * n
+    total = pyramid_iterations(n, steps, stagger)
+    for g in range(total):
+        if should_cancel is not None and should_cancel():
+            raise GenerationCancelled("generation cancelled")
+        active = blocks_in_flight(g, n, steps, stagger)
+        front = min(n - 1, g // stagger)
+        low = active[0]
+        hi = s0 + front
+        if reaction:
+            hi = max(hi, min(total_obs_blocks - 1, s0 + low + window_blocks - 1))
+        lo = max(0, min(s0 + low, hi - window_blocks + 1))
+        zs, ks = [], []
+        for b in range(lo, hi + 1):
+            j = b - s0
+            if j < 0:
+                zb = context[:, b * bs:(b + 1) * bs]
+                kb = torch.zeros(2, dtype=torch.float64)
+            elif j < n and j * stagger <= g:
+                zb = x[j]
+                kb = torch.full((2,), float(ts[done[j]]), dtype=torch.float64)
+            else:  # ahead of the front (reaction mode only): pure noise for the reactor
+                zb = block_noise(seed, b, (2, bs, latent_dim), dev)
+                kb = torch.ones(2, dtype=torch.float64)
+            if reaction:
+                zb = zb.clone()
+                zb[obs_p] = observed[b * bs:(b + 1) * bs]
+                kb[obs_p] = 0.0
+            zs.append(zb)
+            ks.append(kb)
+        z = torch.cat(zs, dim=1)[None]
+        k = torch.stack(ks, dim=1)[None].to(dev, torch.float32)     # [1, 2, nv]
+        nv = hi - lo + 1
+        mask = build_mask(spec.kind, nv, bs, delta=spec.delta, reactor=spec.reactor,
+                          one_way=spec.one_way, device=dev)
+        positions = torch.arange(lo * bs, (hi + 1) * bs, device=dev)
+        v = denoiser(z, k, mask, positions)[0]
+        for j in active:
+            b = s0 + j
+            vb = v[:, (b - lo) * bs:(b - lo + 1) * bs]
+            dt = float(ts[done[j] + 1] - ts[done[j]])
+            if reaction:
+                r = 1 - obs_p
+                x[j][r] = x[j][r] + dt * vb[r]
+            else:
+                x[j] = x[j] + dt * vb
+            done[j] += 1
+            if done[j] == steps and on_block is not None:
+                on_block(b, x[j])
+        if on_step is not None:
+            on_step(g + 1, total)
+    return torch.cat(x, dim=1)
