@@ -36,6 +36,8 @@ class RolloutState:
     observed: torch.Tensor | None = None                 # reaction mode: [N_obs*B, d_z]
     observed_person: int | None = None
     model_id: str = ""
+    meta: dict = field(default_factory=dict)              # the pipeline's own JSON-able bookkeeping
+    decoder_state: dict = field(default_factory=dict)     # streaming VAE decoder state (tensors)
 
     @property
     def next_block(self) -> int:
@@ -45,7 +47,9 @@ class RolloutState:
         tensors = {"latents": self.latents.detach().cpu().float().contiguous()}
         if self.observed is not None:
             tensors["observed"] = self.observed.detach().cpu().float().contiguous()
-        meta = {"version": STATE_VERSION, "seed": self.seed, "block_size": self.block_size,
+        for k, v in self.decoder_state.items():
+            tensors["dec." + k] = v.detach().cpu().float().contiguous()
+        meta = {"meta": self.meta, "version": STATE_VERSION, "seed": self.seed, "block_size": self.block_size,
                 "segments": self.segments, "boundaries": self.boundaries,
                 "observed_person": self.observed_person, "model_id": self.model_id}
         return st_save(tensors, metadata={"intercmdm_state": json.dumps(meta)})
@@ -62,7 +66,8 @@ class RolloutState:
         return cls(latents=tensors["latents"], seed=int(meta["seed"]), block_size=int(meta["block_size"]),
                    segments=list(meta["segments"]), boundaries=list(meta["boundaries"]),
                    observed=tensors.get("observed"), observed_person=meta.get("observed_person"),
-                   model_id=meta.get("model_id", ""))
+                   model_id=meta.get("model_id", ""), meta=meta.get("meta", {}),
+                   decoder_state={k[4:]: v for k, v in tensors.items() if k.startswith("dec.")})
 
     def save(self, path) -> None:
         with open(path, "wb") as f:

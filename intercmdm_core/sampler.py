@@ -126,6 +126,10 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
         if should_cancel is not None and should_cancel():
             raise GenerationCancelled("generation cancelled")
         active = blocks_in_flight(g, n, steps, stagger)
+        if not active:          # stagger > steps leaves idle iterations between blocks
+            if on_step is not None:
+                on_step(g + 1, total)
+            continue
         front = min(n - 1, g // stagger)
         low = active[0]
         hi = s0 + front

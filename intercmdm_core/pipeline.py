@@ -1,0 +1,251 @@
+"""The pipeline: checkpoint -> caption timeline -> two people's motion.
+
+    pipe = InterCMDMPipeline.from_checkpoint()          # the bundled demo checkpoint
+    motion = pipe.generate(load_timeline("presets/timelines/greeting.json"), seed=0)
+    motion.save_npz("motion.npz")
+
+Model (`dit.py`, `vae.py`), sampler (`sampler.py`, `rollout.py`) and text encoder (`text.py`) are
+separate pieces; this file only wires them. The CLI, the worker and the Blender add-on all call
+`generate`, which streams every 12-frame block as soon as it is clean (`on_block`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from . import features as feat
+from .checkpoint import (CheckpointError, load_checkpoint, load_module_state, model_id, prefixed,
+                         save_checkpoint)
+from .config import FPS, FRAMES_PER_LATENT, InterCMDMConfig
+from .dit import DSCausalDiT
+from .rollout import RolloutState, rollout
+from .sampler import GenerationCancelled
+from .text import TextEncoder, build_text_encoder
+from .timeline import Segment, Timeline
+from .vae import TemporalVAE, pad_to_multiple
+
+__all__ = ["InterCMDMPipeline", "Motion", "GenerationCancelled", "CheckpointError"]
+
+
+@dataclass
+class Motion:
+    """Generated motion. joints [2, T, 22, 3] metres y-up 30 fps (only the frames this call made,
+    starting at absolute frame `start_frame`); rotations [2, T, 22, 3, 3] local joint rotations;
+    boundaries: absolute start frame of every segment of the take, then its end."""
+    joints: np.ndarray
+    rotations: np.ndarray
+    fps: int = FPS
+    start_frame: int = 0
+    boundaries: list = field(default_factory=list)
+    captions: list = field(default_factory=list)
+    masks: list = field(default_factory=list)
+    state: RolloutState | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.joints.shape[1])
+
+    def save_npz(self, path: str | Path) -> None:
+        np.savez_compressed(path, joints=self.joints.astype(np.float32),
+                            rotations=self.rotations.astype(np.float32), fps=np.int32(self.fps),
+                            start_frame=np.int32(self.start_frame),
+                            boundaries=np.asarray(self.boundaries, dtype=np.int32),
+                            captions=np.asarray(self.captions, dtype=str),
+                            masks=np.asarray(self.masks, dtype=str))
+
+    @classmethod
+    def load_npz(cls, path: str | Path) -> "Motion":
+        try:
+            with np.load(path, allow_pickle=False) as d:
+                joints = d["joints"]
+                if joints.ndim != 4 or joints.shape[0] != 2 or joints.shape[2:] != (22, 3):
+                    raise ValueError(f"joints has shape {joints.shape}, expected [2, T, 22, 3]")
+                rots = d["rotations"] if "rotations" in d else np.tile(np.eye(3), joints.shape[:3] + (1, 1))
+                return cls(joints=joints, rotations=rots, fps=int(d["fps"]) if "fps" in d else FPS,
+                           start_frame=int(d["start_frame"]) if "start_frame" in d else 0,
+                           boundaries=[int(b) for b in d["boundaries"]] if "boundaries" in d else [0, joints.shape[1]],
+                           captions=[str(c) for c in d["captions"]] if "captions" in d else [],
+                           masks=[str(c) for c in d["masks"]] if "masks" in d else [])
+        except (OSError, KeyError, ValueError) as exc:
+            raise ValueError(f"{path}: not a motion npz from 'intercmdm generate' ({exc})") from None
+
+
+class InterCMDMPipeline:
+    def __init__(self, config: InterCMDMConfig, vae: TemporalVAE, dit: DSCausalDiT,
+                 text_encoder: TextEncoder, *, latent_scale: float = 1.0, model_id: str = "",
+                 device: str | torch.device = "cpu", source: str = ""):
+        self.config = config
+        self.device = torch.device(device)
+        self.vae = vae.to(self.device).eval()
+        self.dit = dit.to(self.device).eval()
+        self.text_encoder = text_encoder
+        self.latent_scale = float(latent_scale)
+        self.model_id = model_id
+        self.source = source
+
+    # -- construction ---------------------------------------------------------------------------
+    @classmethod
+    def from_config(cls, config: InterCMDMConfig, seed: int = 0, text_encoder: TextEncoder | None = None,
+                    device="cpu") -> "InterCMDMPipeline":
+        """Random weights (tests, benchmarks)."""
+        config.validate()
+        torch.manual_seed(seed)
+        vae, dit = TemporalVAE(config.vae), DSCausalDiT(config.dit)
+        return cls(config, vae, dit, text_encoder or build_text_encoder(config.text),
+                   model_id=f"random-{seed}", device=device, source="random weights")
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path | None = None, device="cpu",
+                        text_encoder: TextEncoder | None = None) -> "InterCMDMPipeline":
+        config, tensors, extra, folder = load_checkpoint(path)
+        vae, dit = TemporalVAE(config.vae), DSCausalDiT(config.dit)
+        load_module_state(vae, tensors, "vae", folder)
+        load_module_state(dit, tensors, "dit", folder)
+        if text_encoder is None:
+            try:
+                text_encoder = build_text_encoder(config.text)
+            except (OSError, ValueError, ImportError) as exc:
+                raise CheckpointError(f"{folder}: its text encoder ({config.text.kind}) is unavailable: {exc}") from None
+        return cls(config, vae, dit, text_encoder, latent_scale=float(extra.get("latent_scale", 1.0)),
+                   model_id=model_id(folder), device=device, source=str(folder))
+
+    def save(self, path: str | Path, extra: dict | None = None) -> Path:
+        tensors = {**prefixed(self.vae, "vae"), **prefixed(self.dit, "dit")}
+        return save_checkpoint(path, self.config, tensors, {"latent_scale": self.latent_scale, **(extra or {})})
+
+    @property
+    def block_frames(self) -> int:
+        return self.config.block_frames
+
+    # -- pieces ---------------------------------------------------------------------------------
+    def encode_text(self, caption: str):
+        tokens, mask = self.text_encoder.encode([caption])
+        return tokens.to(self.device), mask.to(self.device)
+
+    @torch.no_grad()
+    def encode_features(self, features: np.ndarray) -> torch.Tensor:
+        """Features [..., F, 262] -> DiT-space latents [..., ceil(F/4), d_z] (VAE mean / scale)."""
+        x = torch.as_tensor(np.asarray(features), dtype=torch.float32, device=self.device)
+        x, _ = pad_to_multiple(self.vae.normalizer.normalize(x), FRAMES_PER_LATENT)
+        mu, _ = self.vae.encode(x)
+        return mu / self.latent_scale
+
+    @torch.no_grad()
+    def decode_latents(self, latents: torch.Tensor):
+        """DiT-space latents [..., T', d_z] -> (joints [..., 4T', 22, 3], rotations) in the canonical frame."""
+        f = self.vae.normalizer.denormalize(self.vae.decode(latents.to(self.device) * self.latent_scale))
+        joints, rots = feat.decode(f.double().cpu().numpy())
+        return joints[..., :-1, :, :], rots[..., :-1, :, :, :]
+
+    # -- the main job -----------------------------------------------------------------------------
+    @torch.no_grad()
+    def generate(self, timeline: Timeline, *, steps: int | None = None, cfg_scale: float | None = None,
+                 seed: int = 0, mask: str | None = None, delta: int | None = None, reactor: int | None = None,
+                 observed: np.ndarray | None = None, observed_person: int = 1,
+                 state: RolloutState | None = None, on_block: Callable | None = None,
+                 on_progress: Callable | None = None, should_cancel: Callable | None = None) -> Motion:
+        """Generate (or, with `state`, extend) a take. See the module docstring of `rollout.py` for the
+        semantics; `observed` [T, 22, 3] world joints selects reaction mode (the other person is the
+        reactor). on_block(start_frame, joints [2, 12, 22, 3]) streams every clean block.
+        Raises GenerationCancelled (with the blocks done so far delivered) and ValueError for bad input.
+        """
+        sc = self.config.sampler
+        steps = sc.steps if steps is None else int(steps)
+        cfg_scale = sc.cfg_scale if cfg_scale is None else float(cfg_scale)
+        if steps < 1 or steps > 1000:
+            raise ValueError(f"steps: must be between 1 and 1000, got {steps}")
+        if not np.isfinite(cfg_scale) or cfg_scale < 0:
+            raise ValueError(f"cfg_scale: must be a non-negative number, got {cfg_scale}")
+        if observed_person not in (1, 2):
+            raise ValueError(f"observed_person: must be 1 or 2, got {observed_person}")
+        bs = self.config.dit.block_size
+        obs_latents, transform = None, None
+        if state is not None:
+            if state.meta.get("transform"):
+                transform = _transform_from_meta(state.meta["transform"])
+        elif observed is not None:
+            obs_latents, transform = self._encode_observed(observed, timeline)
+            if reactor is None:
+                reactor = 3 - observed_person
+            if reactor != 3 - observed_person:
+                raise ValueError(f"reactor: with person {observed_person} observed, the reactor must be "
+                                 f"{3 - observed_person}")
+        if obs_latents is not None or (state is not None and state.observed is not None):
+            # reaction mode: every segment under the reactive mask, the observed person held clean
+            r = 3 - (state.observed_person if state is not None else observed_person)
+            timeline = Timeline([Segment(s.text, s.seconds, "reactive", None, r, s.one_way)
+                                 for s in timeline.segments])
+        start_block = state.next_block if state is not None else 0
+        decoder = self.vae.streaming_decoder(batch=2, device=self.device)
+        if state is not None and state.decoder_state:
+            decoder.load_state_dict({k: v.to(self.device) for k, v in state.decoder_state.items()})
+        chunks_j, chunks_r = [], []
+
+        def block_cb(b, latents):
+            f = self.vae.normalizer.denormalize(decoder.push(latents * self.latent_scale))
+            joints, rots = feat.decode(f.double().cpu().numpy())
+            joints, rots = joints[:, :-1], rots[:, :-1]
+            if transform is not None:
+                joints = np.stack([transform.invert(joints[p], 0) for p in range(2)])
+                rots = rots.copy()
+                rots[:, :, 0] = transform.rotation.T @ rots[:, :, 0]
+            chunks_j.append(joints.astype(np.float32))
+            chunks_r.append(rots.astype(np.float32))
+            if on_block is not None:
+                on_block(b * self.block_frames, chunks_j[-1])
+
+        st = state
+        try:
+            st = rollout(self.dit, self.encode_text, timeline, steps=steps, stagger=sc.stagger,
+                         cfg_scale=cfg_scale, window_blocks=sc.window_blocks, seed=seed, shift=sc.shift,
+                         mask=mask, delta=delta, reactor=reactor, state=state, observed=obs_latents,
+                         observed_person=observed_person, model_id=self.model_id,
+                         on_block=block_cb, on_step=on_progress, should_cancel=should_cancel)
+        finally:
+            if st is not None:
+                st.decoder_state = decoder.state_dict()
+        if transform is not None and state is None:
+            st.meta["transform"] = _transform_to_meta(transform)
+        n_new = len(chunks_j)
+        joints = np.concatenate(chunks_j, axis=1) if chunks_j else np.zeros((2, 0, 22, 3), np.float32)
+        rots = np.concatenate(chunks_r, axis=1) if chunks_r else np.zeros((2, 0, 22, 3, 3), np.float32)
+        assert n_new == st.next_block - start_block
+        return Motion(joints=joints, rotations=rots, start_frame=start_block * self.block_frames,
+                      boundaries=[b * self.block_frames for b in st.boundaries],
+                      captions=[s["text"] for s in st.segments], masks=[s["mask"] for s in st.segments],
+                      state=st)
+
+    def _encode_observed(self, observed: np.ndarray, timeline: Timeline):
+        obs = np.asarray(observed, dtype=np.float64)
+        if obs.ndim != 3 or obs.shape[1:] != (22, 3):
+            raise ValueError(f"observed: expected joints [T, 22, 3], got {obs.shape}")
+        if not np.isfinite(obs).all():
+            raise ValueError("observed: joints contain NaN or infinite values")
+        bs, bf = self.config.dit.block_size, self.block_frames
+        need = sum(timeline.block_counts(bf)) * bf
+        if obs.shape[0] - 1 < need - bf:
+            raise ValueError(f"observed: the given motion has {obs.shape[0]} frames "
+                             f"({obs.shape[0] / FPS:.1f} s) but the timeline needs {need} ({need / FPS:.1f} s)")
+        canon, transform = feat.canonicalize_single(obs)
+        f = feat.encode(canon)
+        blocks = -(-f.shape[0] // bf)
+        pad = blocks * bf - f.shape[0]
+        if pad:
+            f = np.concatenate([f, np.repeat(f[-1:], pad, axis=0)], axis=0)
+        lat = self.encode_features(f)
+        assert lat.shape[0] % bs == 0
+        return lat, transform
+
+
+def _transform_to_meta(tr) -> dict:
+    return {"rotation": np.asarray(tr.rotation).tolist(), "origin": np.asarray(tr.origin).tolist(),
+            "floors": list(tr.floors)}
+
+
+def _transform_from_meta(d: dict):
+    return feat.CanonicalTransform(rotation=np.asarray(d["rotation"]), origin=np.asarray(d["origin"]),
+                                   floors=tuple(d["floors"]))

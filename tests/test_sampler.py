@@ -1,0 +1,204 @@
+"""Pyramid schedule, seeds, CFG batching, reaction mode, and the latent rollout over a timeline."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from intercmdm_core.config import DiTConfig, InterCMDMConfig
+from intercmdm_core.dit import DSCausalDiT
+from intercmdm_core.rollout import RolloutState, rollout
+from intercmdm_core.sampler import (Denoiser, SegmentSpec, block_noise, flow_schedule, sample_segment,
+                                    uncond_text)
+from intercmdm_core.timeline import parse_timeline
+
+BS, D = 3, 8
+
+
+class Spy:
+    """A denoiser that records what it is given and returns a fixed velocity field."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, z, k, mask, positions):
+        self.calls.append((z.clone(), k.clone(), mask.clone(), positions.clone()))
+        return torch.ones_like(z) * 0.5
+
+
+def run_spy(n=4, steps=5, stagger=2, window=25, seed=0, context_blocks=0, observed=None):
+    spy = Spy()
+    ctx = torch.randn(2, context_blocks * BS, D)
+    out = sample_segment(spy, ctx, SegmentSpec(context_blocks, n), block_size=BS, latent_dim=D, steps=steps,
+                         stagger=stagger, window_blocks=window, seed=seed, observed=observed)
+    return spy, out, ctx
+
+
+@pytest.mark.parametrize("n,steps,stagger", [(1, 3, 2), (4, 5, 2), (5, 4, 1), (3, 2, 3), (6, 50, 2)])
+def test_pyramid_schedule(n, steps, stagger):
+    spy, out, _ = run_spy(n, steps, stagger)
+    ts = flow_schedule(steps)
+    busy = [g for g in range((n - 1) * stagger + steps)
+            if any(0 <= g - j * stagger < steps for j in range(n))]
+    assert len(spy.calls) == len(busy)
+    for j in range(n):
+        levels = []
+        for g, (_, k, _, pos) in zip(busy, spy.calls):
+            first_block = int(pos[0]) // BS
+            idx = j - first_block
+            if 0 <= idx < k.shape[2]:
+                levels.append((g, float(k[0, 0, idx])))
+        in_flight = [(g, lv) for g, lv in levels if lv > 0]
+        # block j is first seen (and starts) exactly stagger*j iterations after block 0 ...
+        assert levels[0][0] == j * stagger
+        # ... takes exactly `steps` updates at the levels t_0 = 1 > ... > t_{steps-1} ...
+        assert [lv for _, lv in in_flight] == pytest.approx([float(t) for t in ts[:steps]])
+        assert [g for g, _ in in_flight] == list(range(j * stagger, j * stagger + steps))
+        # ... and is clean (k = 0) afterwards
+        assert all(lv == 0 for g, lv in levels if g >= j * stagger + steps)
+    # with a constant velocity 0.5, every block moves by exactly -0.5 from its noise
+    for j in range(n):
+        want = block_noise(0, j, (2, BS, D)) - 0.5
+        assert torch.allclose(out[:, j * BS:(j + 1) * BS], want, atol=1e-6)
+
+
+def test_first_block_starts_from_pure_noise():
+    spy, _, _ = run_spy(3, 4, 2, seed=7)
+    z, k, _, pos = spy.calls[0]
+    assert z.shape[2] == BS and float(k.max()) == 1.0 and int(pos[0]) == 0
+    assert torch.equal(z[0], block_noise(7, 0, (2, BS, D)))
+
+
+def test_window_bounds_the_view_and_keeps_context_clean():
+    spy, _, ctx = run_spy(n=6, steps=4, stagger=1, window=5, context_blocks=7)
+    for z, k, mask, pos in spy.calls:
+        nv = z.shape[2] // BS
+        assert nv <= 5 and mask.shape == (2 * nv * BS, 2 * nv * BS)
+        lo = int(pos[0]) // BS
+        for i in range(nv):
+            if lo + i < 7:     # context blocks are given clean, at level 0
+                assert float(k[0, :, i].abs().max()) == 0.0
+                assert torch.equal(z[0, :, i * BS:(i + 1) * BS], ctx[:, (lo + i) * BS:(lo + i + 1) * BS])
+
+
+def test_same_seed_same_output_and_seed_matters():
+    torch.manual_seed(0)
+    m = DSCausalDiT(DiTConfig.tiny()).eval()
+    for p in m.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    text = torch.randn(1, 4, 16)
+    tm = torch.ones(1, 4, dtype=torch.bool)
+    den = Denoiser(m, (text, tm), uncond_text(text, tm), 2.0)
+
+    def go(seed):
+        return sample_segment(den, torch.zeros(2, 0, 16), SegmentSpec(0, 3), block_size=3, latent_dim=16,
+                              steps=4, stagger=2, window_blocks=25, seed=seed)
+    a, b, c = go(1), go(1), go(2)
+    assert torch.equal(a, b)
+    assert not torch.allclose(a, c)
+
+
+def test_cfg_batches_both_branches_in_one_forward():
+    calls = []
+
+    class M(torch.nn.Module):
+        def forward(self, z, k, text, text_mask, mask, positions=None):
+            calls.append((z.shape[0], text_mask.clone()))
+            return text_mask.any(-1).float()[:, None, None, None] * torch.ones_like(z)
+
+    text, tm = torch.randn(1, 3, 4), torch.ones(1, 3, dtype=torch.bool)
+    den = Denoiser(M(), (text, tm), uncond_text(text, tm), 3.0)
+    v = den(torch.zeros(1, 2, 3, 2), torch.zeros(1, 2, 1), None, None)
+    assert len(calls) == 1 and calls[0][0] == 2
+    assert bool(calls[0][1][0].all()) and not bool(calls[0][1][1].any())
+    assert torch.allclose(v, torch.full_like(v, 3.0))        # v_u + 3 (v_c - v_u) = 0 + 3 * 1
+    calls.clear()
+    Denoiser(M(), (text, tm), uncond_text(text, tm), 1.0)(torch.zeros(1, 2, 3, 2), torch.zeros(1, 2, 1), None, None)
+    assert calls[0][0] == 1                                   # scale 1: no unconditional branch
+
+
+def test_reaction_mode_holds_the_observed_person_clean():
+    observed = torch.randn(8 * BS, D)
+    spy, out, _ = run_spy(n=4, steps=3, stagger=1, window=6, observed=observed)
+    assert torch.equal(out[0], observed[:4 * BS])             # person 1 untouched
+    assert not torch.equal(out[1], observed[:4 * BS])
+    for z, k, _, pos in spy.calls:
+        assert float(k[0, 0].abs().max()) == 0.0              # observed at level 0
+        lo = int(pos[0]) // BS
+        assert torch.equal(z[0, 0], observed[lo * BS: lo * BS + z.shape[2]])
+    # the view reaches ahead into the observed future: a full window from the first iteration on
+    assert int(spy.calls[0][3][0]) == 0 and int(spy.calls[0][3][-1]) + 1 == 6 * BS
+    assert int(spy.calls[-1][3][-1]) + 1 == 8 * BS
+    with pytest.raises(ValueError, match="observed"):
+        run_spy(n=9, steps=2, stagger=1, observed=observed)
+
+
+# ---------------------------------------------------------------------------- rollout
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    torch.manual_seed(0)
+    cfg = InterCMDMConfig.preset("tiny")
+    m = DSCausalDiT(cfg.dit).eval()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.normal_(0, 0.2)
+    return m
+
+
+def encode(caption):
+    g = torch.Generator().manual_seed(sum(map(ord, caption)))
+    return torch.randn(1, 5, 16, generator=g), torch.ones(1, 5, dtype=torch.bool)
+
+
+KW = dict(steps=4, stagger=2, cfg_scale=2.0, window_blocks=4, seed=5)
+SEGS = [{"text": "walk together", "seconds": 1.2},
+        {"text": "follow", "seconds": 2.0, "mask": "leader_follower", "delta": 4},
+        {"text": "react", "seconds": 0.4, "mask": "reactive", "reactor": 1},
+        {"text": "alone", "seconds": 1.6, "mask": "independent"}]
+
+
+def test_rollout_frames_and_boundaries(tiny_model):
+    tl = parse_timeline({"segments": SEGS[:3]})
+    st = rollout(tiny_model, encode, tl, **KW)
+    assert st.boundaries == [0, 3, 8, 9]                   # 1.2 s = 3 blocks, 2.0 s = 5, 0.4 s = 1
+    assert st.latents.shape == (2, 9 * 3, 16)
+    assert [s["mask"] for s in st.segments] == ["simultaneous", "leader_follower", "reactive"]
+
+
+@pytest.mark.parametrize("split", [1, 2, 3])
+def test_stop_and_continue_equals_one_run(tiny_model, split):
+    whole = rollout(tiny_model, encode, parse_timeline({"segments": SEGS}), **KW)
+    first = rollout(tiny_model, encode, parse_timeline({"segments": SEGS[:split]}), **KW)
+    saved = RolloutState.from_bytes(first.to_bytes())
+    rest = rollout(tiny_model, encode, parse_timeline({"segments": SEGS[split:]}), state=saved, **KW)
+    assert rest.boundaries == whole.boundaries
+    assert torch.equal(rest.latents, whole.latents)
+
+
+def test_stop_and_continue_in_reaction_mode(tiny_model):
+    observed = torch.randn(12 * 3, 16)
+    kw = dict(KW, observed=observed, observed_person=1)
+    tl = [dict(s, mask="reactive", reactor=2) for s in SEGS[:3]]
+    whole = rollout(tiny_model, encode, parse_timeline({"segments": tl}), **kw)
+    first = rollout(tiny_model, encode, parse_timeline({"segments": tl[:1]}), **kw)
+    rest = rollout(tiny_model, encode, parse_timeline({"segments": tl[1:]}),
+                   state=RolloutState.from_bytes(first.to_bytes()), **KW)
+    assert torch.equal(rest.latents, whole.latents)
+    assert torch.equal(whole.latents[0], observed[:whole.latents.shape[1]])
+
+
+def test_rollout_state_rejects_garbage():
+    with pytest.raises(ValueError, match="rollout state"):
+        RolloutState.from_bytes(b"not a state at all")
+
+
+def test_flow_schedule_shift_and_bounds():
+    ts = flow_schedule(10, shift=3.0)
+    assert float(ts[0]) == 1.0 and float(ts[-1]) == 0.0
+    assert bool((ts[1:] < ts[:-1]).all())
+    assert float(ts[5]) > 0.5            # a shift > 1 spends more steps at high noise
+    with pytest.raises(ValueError, match="steps"):
+        flow_schedule(0)
+    assert math.isclose(float(flow_schedule(4)[1]), 0.75)
+    assert np.allclose(flow_schedule(4).numpy(), [1, 0.75, 0.5, 0.25, 0])
