@@ -51,16 +51,32 @@ def noise_blocks(z0: torch.Tensor, levels: torch.Tensor, block_size: int, noise:
     return (1 - t) * z0 + t * noise, noise - z0
 
 
+def draw_randomness(gen: torch.Generator, batch: int, num_blocks: int, latent_shape, train: TrainConfig, *,
+                    cond_dropout: float, forced_kind: str | None = None) -> dict:
+    """Everything random in one training step, drawn for the whole (global) batch so that data-parallel
+    ranks can each take their slice and agree with a single-process run: the mask (one per step),
+    per-example swap and caption dropout, per-block levels and the noise."""
+    swap = torch.rand(batch, generator=gen) < train.swap_prob
+    choice = sample_mask_choice(gen, train, forced_kind)
+    levels = torch.rand(batch, num_blocks, generator=gen)
+    noise = torch.randn((batch, *latent_shape), generator=gen)
+    drop = torch.rand(batch, generator=gen) < cond_dropout
+    return {"mask": choice, "swap": swap, "levels": levels, "noise": noise, "dropped": drop}
+
+
 def blockwise_fm_loss(model, z0: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor,
                       gen: torch.Generator, train: TrainConfig, *, cond_dropout: float,
                       token_mask: torch.Tensor | None = None, forced_kind: str | None = None,
-                      return_info: bool = False):
+                      return_info: bool = False, global_batch: int | None = None,
+                      rank_slice: slice | None = None, reduction: str = "mean"):
     """One training loss of the block-wise objective.
 
     z0: clean latents [b, 2, T', d_z] (T' a multiple of the block size); text [b, L, d_text];
     text_mask [b, L]; token_mask optional bool [b, T'] (False = padding, excluded from the loss).
-    One mask is drawn for the whole batch (masks are [2T', 2T'], shared by the batch).
-    Returns the mean squared velocity error (and a dict with what was drawn).
+    One mask is drawn per step (masks are [2T', 2T'], shared by the batch). With `global_batch` and
+    `rank_slice`, the randomness is drawn for the global batch and this call uses its slice (z0 and
+    the rest are the local slice). reduction="mean" returns the mean squared velocity error;
+    "sum" returns (sum, count) for an exact mean across ranks.
     """
     b, _, t, _ = z0.shape
     bs = model.cfg.block_size
@@ -68,25 +84,30 @@ def blockwise_fm_loss(model, z0: torch.Tensor, text: torch.Tensor, text_mask: to
         raise ValueError(f"z0: {t} latent steps is not a multiple of the block size {bs}")
     nb = t // bs
     dev = z0.device
-    # random swap of the two people (per example)
-    swap = torch.rand(b, generator=gen) < train.swap_prob
-    if swap.any():
-        z0 = torch.where(swap.to(dev)[:, None, None, None], z0.flip(1), z0)
-    choice = sample_mask_choice(gen, train, forced_kind)
-    mask = choice.build(nb, bs, device=dev)
-    levels = torch.rand(b, nb, generator=gen).to(dev)
-    noise = torch.randn(z0.shape, generator=gen).to(dev)
+    rand = draw_randomness(gen, global_batch or b, nb, z0.shape[1:], train, cond_dropout=cond_dropout,
+                           forced_kind=forced_kind)
+    if rank_slice is not None:
+        rand = {k: (v[rank_slice] if torch.is_tensor(v) else v) for k, v in rand.items()}
+    swap, levels = rand["swap"].to(dev), rand["levels"].to(dev)
+    noise, drop = rand["noise"].to(dev), rand["dropped"].to(dev)
+    if swap.shape[0] != b:
+        raise ValueError(f"rank_slice: selects {swap.shape[0]} examples but z0 holds {b}")
+    z0 = torch.where(swap[:, None, None, None], z0.flip(1), z0)       # random swap of the two people
+    mask = rand["mask"].build(nb, bs, device=dev)
     zt, target = noise_blocks(z0, levels, bs, noise)
-    drop = (torch.rand(b, generator=gen) < cond_dropout).to(dev)
     text_mask = text_mask & ~drop[:, None]
     pred = model(zt, levels, text, text_mask, mask)
     err = (pred - target).pow(2).mean(-1)          # [b, 2, T']
     if token_mask is not None:
         # token masks are per example and shared by both people, so the swap leaves them valid
         w = token_mask.to(err.dtype)[:, None, :].expand_as(err)
-        loss = (err * w).sum() / w.sum().clamp_min(1.0)
     else:
-        loss = err.mean()
+        w = torch.ones_like(err)
+    total, count = (err * w).sum(), w.sum()
+    if reduction == "sum":
+        out = (total, count)
+    else:
+        out = total / count.clamp_min(1.0)
     if return_info:
-        return loss, {"mask": choice, "swap": swap, "levels": levels, "dropped": drop}
-    return loss
+        return out, rand
+    return out

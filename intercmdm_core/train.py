@@ -1,0 +1,539 @@
+"""Training: `intercmdm train-vae` and `intercmdm train-dit` (plain PyTorch, no framework).
+
+Defaults are the paper's (SPEC section 1, `TrainConfig`): VAE on 64-frame clips with a 10-frame
+stride, AdamW 2e-4, batch 256, lr x0.1 twice, grad-norm clip 1.0; DiT with AdamW 1e-4, batch 64,
+sequences clipped or padded to 300 frames, masks 60/20/10/10. Every setting can be overridden with
+`--set section.key=value` or a JSON config file (`--config`).
+
+Data (`--data KIND:PATH`, repeatable): `cmu:<shared>/data/cmu`, `interhuman:<root>`, `interx:<root>`
+(Inter-X also needs `--smplx-model` unless the files carry joints).
+
+Runs write `<out>/log.jsonl` (one JSON object per logged step), checkpoints `<out>/last/` (a usable
+checkpoint plus `trainer.safetensors` / `trainer.json`: optimizer, RNG, step) every `--ckpt-every`
+steps, and `<out>/final/`. `--resume` continues bit for bit from `<out>/last/`.
+
+Several GPUs or machines: run the same command under `torchrun --nproc_per_node N`; the global batch
+is split across ranks (DistributedDataParallel; gloo on CPU, nccl on CUDA), and all randomness is
+drawn for the global batch, so the loss equals a single-process run on the same global batch.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from .checkpoint import (CheckpointError, load_checkpoint, load_module_state, prefixed,
+                         save_checkpoint)
+from .cli import command, resolve_device
+from .config import FRAMES_PER_LATENT, InterCMDMConfig
+from .dit import DSCausalDiT
+from .features import mirror_features
+from .flow import blockwise_fm_loss
+from .vae import FeatureNormalizer, TemporalVAE
+
+# ----------------------------------------------------------------------------- config overrides
+
+
+def apply_overrides(cfg: InterCMDMConfig, pairs: list[str]) -> InterCMDMConfig:
+    """`section.key=value` overrides (value parsed as JSON when it can be)."""
+    data = cfg.to_dict()
+    for item in pairs or []:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ValueError(f"--set: expected section.key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        section, name = key.split(".", 1)
+        if section not in data or name not in data[section]:
+            raise ValueError(f"--set: unknown setting {key!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        data[section][name] = value
+    return InterCMDMConfig.from_dict(data)
+
+
+def load_config(preset: str, path: str | None, overrides: list[str]) -> InterCMDMConfig:
+    if path:
+        try:
+            cfg = InterCMDMConfig.load(path)
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"--config: cannot read {path} ({exc})") from None
+    else:
+        cfg = InterCMDMConfig.preset(preset)
+    return apply_overrides(cfg, overrides)
+
+
+# ----------------------------------------------------------------------------- data
+
+
+@dataclass
+class Example:
+    features: np.ndarray          # [2, F, 262] (or [F, 262] for VAE-only single clips)
+    caption: str
+    forced_kind: str | None = None  # "independent" for two unrelated single clips
+    name: str = ""
+
+
+def load_examples(specs: list[str], *, holdout: set[str] = frozenset(), independent_pairs: int = 0,
+                  seed: int = 0, seq_frames: int = 300, smplx_model: str | None = None):
+    """Parse `--data` specs into (pairs, singles) lists of Example. Held-out names are dropped."""
+    pairs, singles = [], []
+    for spec in specs:
+        if ":" not in spec:
+            raise ValueError(f"--data: expected KIND:PATH (cmu, interhuman, interx), got {spec!r}")
+        kind, path = spec.split(":", 1)
+        if kind == "cmu":
+            from .data.cmu import independent_pairs as make_indep
+            from .data.cmu import load_cmu_pairs, load_cmu_singles
+            for r in load_cmu_pairs(path):
+                if r["name"] not in holdout:
+                    pairs.append(Example(r["features"], r["caption"], None, r["name"]))
+            single_recs = [r for r in load_cmu_singles(path) if r["name"] not in holdout]
+            singles += [Example(r["features"], r["caption"], None, r["name"]) for r in single_recs]
+            if independent_pairs and len(single_recs) >= 2:
+                for r in make_indep(single_recs, seed, independent_pairs, max_frames=seq_frames + 1):
+                    pairs.append(Example(r["features"], r["caption"], "independent", r["name"]))
+        elif kind == "interhuman":
+            from .data.interhuman import PairDataset
+            ds = PairDataset(path, split="train", seq_frames=seq_frames)
+            for i in range(len(ds)):
+                item = ds.sequence(i) if hasattr(ds, "sequence") else ds[i]
+                pairs.append(_example_from_item(item))
+        elif kind == "interx":
+            from .data.interx import InterXDataset
+            ds = InterXDataset(path, split="train", smplx_model=smplx_model)
+            for i in range(len(ds)):
+                pairs.append(_example_from_item(ds[i]))
+        else:
+            raise ValueError(f"--data: unknown dataset kind {kind!r}; use cmu, interhuman or interx")
+    return pairs, singles
+
+
+def _example_from_item(item) -> Example:
+    if isinstance(item, dict):
+        f, cap = item["features"], item.get("caption") or item.get("captions", [""])[0]
+    else:
+        f, cap = item.features, (item.captions[0] if getattr(item, "captions", None) else item.caption)
+    return Example(np.asarray(f, np.float32), str(cap))
+
+
+def rotate_features(f: np.ndarray, yaw: float) -> np.ndarray:
+    """Turn positions and velocities of features [..., 262] about +y by `yaw` radians (the 6D part
+    is local to the parents and the contacts are invariant)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    r = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=np.float32)
+    out = f.copy()
+    for sl in (slice(0, 66), slice(66, 132)):
+        xyz = out[..., sl].reshape(out.shape[:-1] + (22, 3))
+        out[..., sl] = (xyz @ r.T).reshape(out.shape[:-1] + (66,))
+    return out
+
+
+def vae_windows(seqs: list[np.ndarray], clip: int, stride: int):
+    """Per-person feature sequences [F, 262] -> windows [N, clip, 262] and masks [N, clip]
+    (short sequences are edge-padded and masked)."""
+    xs, ms = [], []
+    for f in seqs:
+        n = len(f)
+        if n < clip:
+            pad = np.concatenate([f, np.repeat(f[-1:], clip - n, 0)], 0)
+            xs.append(pad)
+            ms.append(np.arange(clip) < n)
+            continue
+        for s in range(0, n - clip + 1, stride):
+            xs.append(f[s:s + clip])
+            ms.append(np.ones(clip, bool))
+    return torch.as_tensor(np.stack(xs), dtype=torch.float32), torch.as_tensor(np.stack(ms))
+
+
+# ----------------------------------------------------------------------------- distributed
+
+
+class Dist:
+    def __init__(self, device: str):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.enabled = self.world > 1
+        if self.enabled and not dist.is_initialized():
+            dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+        if self.enabled and device.startswith("cuda"):
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def local_slice(self, n: int) -> slice:
+        if n % self.world:
+            raise ValueError(f"batch size {n} must be divisible by the {self.world} processes")
+        k = n // self.world
+        return slice(self.rank * k, (self.rank + 1) * k)
+
+    def all_sum(self, t: torch.Tensor) -> torch.Tensor:
+        if self.enabled:
+            t = t.clone()
+            dist.all_reduce(t)
+        return t
+
+    def wrap(self, model):
+        if not self.enabled:
+            return model
+        from torch.nn.parallel import DistributedDataParallel
+        return DistributedDataParallel(model)
+
+    def barrier(self):
+        if self.enabled:
+            dist.barrier()
+
+
+# ----------------------------------------------------------------------------- trainer state
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer):
+    sd = opt.state_dict()
+    tensors, meta = {}, {"param_groups": sd["param_groups"], "state": {}}
+    for idx, st in sd["state"].items():
+        meta["state"][str(idx)] = []
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"opt.{idx}.{k}"] = v
+                meta["state"][str(idx)].append(k)
+    return tensors, meta
+
+
+def _load_optimizer(opt, tensors, meta):
+    state = {int(i): {k: tensors[f"opt.{i}.{k}"] for k in keys} for i, keys in meta["state"].items()}
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def save_trainer(folder: Path, opt, gen: torch.Generator, step: int, extra: dict):
+    from safetensors.torch import save_file
+    tensors, meta = _optimizer_tensors(opt)
+    tensors["rng"] = gen.get_state()
+    tensors["torch_rng"] = torch.get_rng_state()      # the VAE's reparameterisation noise
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(folder / "trainer.safetensors"))
+    (folder / "trainer.json").write_text(json.dumps({"step": step, "optimizer": meta, **extra}))
+
+
+def load_trainer(folder: Path, opt, gen: torch.Generator) -> dict:
+    from safetensors.torch import load_file
+    f = folder / "trainer.safetensors"
+    if not f.is_file():
+        raise CheckpointError(f"{folder}: no trainer state to resume from (trainer.safetensors)")
+    tensors = load_file(str(f))
+    meta = json.loads((folder / "trainer.json").read_text())
+    _load_optimizer(opt, tensors, meta["optimizer"])
+    gen.set_state(tensors["rng"])
+    if "torch_rng" in tensors:
+        torch.set_rng_state(tensors["torch_rng"])
+    return meta
+
+
+def lr_at(step: int, total: int, base: float, milestones=(0.5, 0.75), warmup: int = 0) -> float:
+    """Step decay x0.1 at each milestone fraction (the paper: twice), optional linear warm-up."""
+    lr = base * (0.1 ** sum(step >= int(m * total) for m in milestones))
+    if warmup and step < warmup:
+        lr *= (step + 1) / warmup
+    return lr
+
+
+class RunLog:
+    def __init__(self, out: Path, enabled: bool, resume: bool):
+        self.enabled = enabled
+        self.path = out / "log.jsonl"
+        if enabled:
+            out.mkdir(parents=True, exist_ok=True)
+            if not resume and self.path.exists():
+                self.path.unlink()
+
+    def write(self, **row):
+        if self.enabled:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(row) + "\n")
+
+
+# ----------------------------------------------------------------------------- VAE
+
+
+def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps: int, device: str = "cpu",
+              seed: int = 0, resume: bool = False, ckpt_every: int = 500, log_every: int = 10,
+              progress: bool = True, mirror: bool = True, stop_after: int | None = None) -> dict:
+    """Train the VAE on per-person feature sequences; returns the final losses. Writes <out>/final."""
+    from tqdm import tqdm
+    tc = cfg.train
+    dd = Dist(device)
+    torch.manual_seed(seed)
+    if mirror:
+        seqs = list(seqs) + [mirror_features(s).astype(np.float32) for s in seqs]
+    vae = TemporalVAE(cfg.vae)
+    vae.set_normalizer(FeatureNormalizer.fit(seqs))
+    x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)
+    vae = vae.to(device)
+    model = dd.wrap(vae)
+    opt = torch.optim.AdamW(vae.parameters(), lr=tc.vae_lr)
+    gen = torch.Generator().manual_seed(seed)
+    step = 0
+    log = RunLog(out, dd.main, resume)
+    if resume:
+        _, tensors, _, folder = load_checkpoint(out / "last")
+        load_module_state(vae, tensors, "vae", folder)
+        step = load_trainer(folder, opt, gen)["step"]
+    batch = min(tc.vae_batch_size, len(x_all))
+    batch -= batch % dd.world
+    sl = dd.local_slice(batch)
+    bar = tqdm(total=steps, initial=step, desc="train-vae", disable=not (progress and dd.main), dynamic_ncols=True)
+    t0, last = time.time(), {}
+    while step < min(steps, stop_after or steps):
+        idx = torch.randint(0, len(x_all), (batch,), generator=gen)[sl]
+        x = vae.normalizer.normalize(x_all[idx].to(device))
+        mask = m_all[idx].to(device)
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, steps, tc.vae_lr)
+        recon, mu, logvar = model(x)
+        terms = vae.loss_terms(x, recon, mu, logvar, mask=mask)
+        loss = terms["loss"] if isinstance(terms, dict) else terms
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(vae.parameters(), tc.grad_clip)
+        opt.step()
+        step += 1
+        last = {k: float(v.detach()) for k, v in (terms.items() if isinstance(terms, dict) else [("loss", loss)])}
+        bar.set_postfix(loss=f"{last['loss']:.4f}")
+        bar.update(1)
+        if step % log_every == 0 or step == steps:
+            log.write(step=step, lr=opt.param_groups[0]["lr"], time=round(time.time() - t0, 2), **last)
+        if dd.main and (step % ckpt_every == 0 or step == steps):
+            folder = save_checkpoint(out / "last", cfg, prefixed(vae, "vae"), {"kind": "vae", "step": step})
+            save_trainer(folder, opt, gen, step, {})
+    bar.close()
+    if dd.main and step == steps:
+        scale = latent_scale(vae, seqs, device)
+        save_checkpoint(out / "final", cfg, prefixed(vae, "vae"),
+                        {"kind": "vae", "step": step, "latent_scale": scale, "final_losses": last})
+    dd.barrier()
+    return last
+
+
+@torch.no_grad()
+def latent_scale(vae: TemporalVAE, seqs: list[np.ndarray], device: str) -> float:
+    """Std of the VAE means over the data: the DiT works on mu / scale (unit variance)."""
+    vals = []
+    for f in seqs:
+        n = len(f) - len(f) % FRAMES_PER_LATENT
+        if n < FRAMES_PER_LATENT:
+            continue
+        x = vae.normalizer.normalize(torch.as_tensor(f[:n], dtype=torch.float32, device=device))
+        vals.append(vae.encode(x[None])[0][0])
+    return float(torch.cat(vals).std()) if vals else 1.0
+
+
+# ----------------------------------------------------------------------------- DiT
+
+
+@torch.no_grad()
+def encode_examples(vae: TemporalVAE, examples: list[Example], scale: float, seq_frames: int,
+                    block_frames: int, device: str, *, yaws: int = 1, mirror: bool = False, seed: int = 0):
+    """VAE-encode every example (and its augmented copies) once: latents [N, 2, T', d_z] (DiT space),
+    token masks [N, T'] (False = padding), captions and forced kinds."""
+    rng = np.random.default_rng(seed)
+    frames = (seq_frames // block_frames) * block_frames
+    lats, masks, caps, kinds = [], [], [], []
+    for ex in examples:
+        variants = [ex.features]
+        if mirror:
+            variants.append(mirror_features(ex.features).astype(np.float32))
+        aug = []
+        for v in variants:
+            aug.append(v)
+            aug += [rotate_features(v, float(rng.uniform(-np.pi, np.pi))) for _ in range(yaws - 1)]
+        for f in aug:
+            n = f.shape[1]
+            starts = [0] if n <= frames else list(range(0, n - frames + 1, max(block_frames, (n - frames) // 3 or 1)))
+            for s in starts:
+                crop = f[:, s:s + frames]
+                valid = crop.shape[1]
+                if valid < frames:
+                    crop = np.concatenate([crop, np.repeat(crop[:, -1:], frames - valid, 1)], 1)
+                x = vae.normalizer.normalize(torch.as_tensor(crop, dtype=torch.float32, device=device))
+                mu, _ = vae.encode(x)
+                lats.append((mu / scale).cpu())
+                tm = torch.zeros(frames // FRAMES_PER_LATENT, dtype=torch.bool)
+                tm[: math.ceil(valid / FRAMES_PER_LATENT)] = True
+                masks.append(tm)
+                caps.append(ex.caption)
+                kinds.append(ex.forced_kind)
+    return torch.stack(lats), torch.stack(masks), caps, kinds
+
+
+def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example], out: Path, *, steps: int,
+              device: str = "cpu", seed: int = 0, resume: bool = False, ckpt_every: int = 500,
+              log_every: int = 10, progress: bool = True, yaws: int = 1, mirror: bool = False,
+              text_encoder=None, vae: TemporalVAE | None = None, scale: float | None = None,
+              independent_fraction: float | None = None, stop_after: int | None = None) -> dict:
+    """Train the DS-Causal-DiT on VAE latents of `examples`. Writes <out>/final (a full checkpoint)."""
+    from tqdm import tqdm
+
+    from .text import build_text_encoder
+    tc = cfg.train
+    dd = Dist(device)
+    torch.manual_seed(seed)
+    if vae is None:
+        vcfg, vtensors, vextra, vfolder = load_checkpoint(vae_ckpt)
+        if vcfg.vae != cfg.vae:
+            raise CheckpointError(f"{vfolder}: its VAE config differs from the DiT run's vae section")
+        vae = TemporalVAE(cfg.vae)
+        load_module_state(vae, vtensors, "vae", vfolder)
+        scale = float(vextra.get("latent_scale", 1.0))
+    vae = vae.to(device).eval()
+    scale = 1.0 if scale is None else scale
+    lat, tmask, caps, kinds = encode_examples(vae, examples, scale, tc.seq_frames, cfg.block_frames, device,
+                                              yaws=yaws, mirror=mirror, seed=seed)
+    enc = text_encoder or build_text_encoder(cfg.text)
+    uniq = sorted(set(caps))
+    tok, tmk = enc.encode(uniq)
+    cap_index = torch.tensor([uniq.index(c) for c in caps])
+    groups = {"real": torch.tensor([i for i, k in enumerate(kinds) if k is None], dtype=torch.long),
+              "independent": torch.tensor([i for i, k in enumerate(kinds) if k == "independent"], dtype=torch.long)}
+    if independent_fraction is None:
+        independent_fraction = len(groups["independent"]) / max(1, len(kinds))
+    dit = DSCausalDiT(cfg.dit).to(device)
+    model = dd.wrap(dit)
+    opt = torch.optim.AdamW(dit.parameters(), lr=tc.lr)
+    gen = torch.Generator().manual_seed(seed)
+    step = 0
+    log = RunLog(out, dd.main, resume)
+    if resume:
+        _, tensors, _, folder = load_checkpoint(out / "last")
+        load_module_state(dit, tensors, "dit", folder)
+        step = load_trainer(folder, opt, gen)["step"]
+    batch = tc.batch_size - tc.batch_size % dd.world
+    sl = dd.local_slice(batch)
+    bar = tqdm(total=steps, initial=step, desc="train-dit", disable=not (progress and dd.main), dynamic_ncols=True)
+    t0, last = time.time(), {}
+    while step < min(steps, stop_after or steps):
+        # the sampler of training examples: a step is either real pairs under the multi-task masks,
+        # or (never mixed) two unrelated single clips under the independent mask only
+        use_indep = len(groups["independent"]) > 0 and (
+            len(groups["real"]) == 0 or float(torch.rand(1, generator=gen)) < independent_fraction)
+        pool = groups["independent"] if use_indep else groups["real"]
+        idx = pool[torch.randint(0, len(pool), (batch,), generator=gen)][sl]
+        z0 = lat[idx].to(device)
+        ci = cap_index[idx]
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, steps, tc.lr, warmup=min(200, steps // 10))
+        total, count = blockwise_fm_loss(model if not dd.enabled else _DDPProxy(model, dit), z0,
+                                         tok[ci].to(device), tmk[ci].to(device), gen, tc,
+                                         cond_dropout=cfg.dit.cond_dropout, token_mask=tmask[idx].to(device),
+                                         forced_kind="independent" if use_indep else None,
+                                         global_batch=batch, rank_slice=sl, reduction="sum")
+        n_all = dd.all_sum(count.detach())
+        loss = total * dd.world / n_all
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(dit.parameters(), tc.grad_clip)
+        opt.step()
+        step += 1
+        mean = float(dd.all_sum(total.detach()) / n_all)
+        last = {"loss": mean}
+        bar.set_postfix(loss=f"{mean:.4f}")
+        bar.update(1)
+        if step % log_every == 0 or step == steps:
+            log.write(step=step, lr=opt.param_groups[0]["lr"], time=round(time.time() - t0, 2),
+                      independent=bool(use_indep), **last)
+        if dd.main and (step % ckpt_every == 0 or step == steps):
+            tensors = {**prefixed(vae, "vae"), **prefixed(dit, "dit")}
+            folder = save_checkpoint(out / "last", cfg, tensors, {"kind": "full", "step": step, "latent_scale": scale})
+            save_trainer(folder, opt, gen, step, {})
+    bar.close()
+    if dd.main and step == steps:
+        save_checkpoint(out / "final", cfg, {**prefixed(vae, "vae"), **prefixed(dit, "dit")},
+                        {"kind": "full", "step": step, "latent_scale": scale, "final_losses": last,
+                         "examples": len(lat)})
+    dd.barrier()
+    return last
+
+
+class _DDPProxy(torch.nn.Module):
+    """Calls the DDP-wrapped module but exposes the inner model's `cfg` (the loss reads it)."""
+
+    def __init__(self, ddp, inner):
+        super().__init__()
+        self.ddp = ddp
+        self.cfg = inner.cfg
+
+    def forward(self, *args, **kwargs):
+        return self.ddp(*args, **kwargs)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _common(p: argparse.ArgumentParser):
+    p.add_argument("--data", action="append", required=True, help="KIND:PATH (cmu, interhuman, interx); repeatable")
+    p.add_argument("--out", required=True, help="run folder (log.jsonl, last/, final/)")
+    p.add_argument("--preset", default="base", choices=("base", "demo", "tiny"))
+    p.add_argument("--config", default=None, help="JSON config file (InterCMDMConfig)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a setting")
+    p.add_argument("--steps", type=int, default=None, help="optimizer steps (default: from the epochs)")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from <out>/last bit for bit")
+    p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--holdout", default="", help="comma-separated example names to keep out of training")
+    p.add_argument("--smplx-model", default=None, help="SMPL-X model folder (Inter-X)")
+
+
+def _steps_from_epochs(n_items: int, batch: int, epochs: int) -> int:
+    return max(1, math.ceil(n_items / batch) * epochs)
+
+
+@command("train-vae", "train the causal temporal motion VAE")
+def cmd_train_vae(argv):
+    p = argparse.ArgumentParser(prog="intercmdm train-vae")
+    _common(p)
+    a = p.parse_args(argv)
+    cfg = load_config(a.preset, a.config, a.set)
+    holdout = {h for h in a.holdout.split(",") if h}
+    pairs, singles = load_examples(a.data, holdout=holdout, smplx_model=a.smplx_model)
+    seqs = [f for ex in pairs for f in ex.features] + [ex.features for ex in singles]
+    if not seqs:
+        raise ValueError("--data: no training sequences found")
+    n_windows = len(vae_windows(seqs, cfg.train.vae_clip_frames, cfg.train.vae_clip_stride)[0])
+    steps = a.steps or _steps_from_epochs(n_windows, cfg.train.vae_batch_size, cfg.train.vae_epochs)
+    last = train_vae(cfg, seqs, Path(a.out), steps=steps, device=resolve_device(a.device), seed=a.seed,
+                     resume=a.resume, ckpt_every=a.ckpt_every, log_every=a.log_every)
+    print(json.dumps({"final": str(Path(a.out) / "final"), "steps": steps, **last}))
+    return 0
+
+
+@command("train-dit", "train the DS-Causal-DiT on VAE latents")
+def cmd_train_dit(argv):
+    p = argparse.ArgumentParser(prog="intercmdm train-dit")
+    _common(p)
+    p.add_argument("--vae", required=True, help="VAE checkpoint (the final/ folder of train-vae)")
+    p.add_argument("--independent-pairs", type=int, default=0,
+                   help="CMU: this many pairs of two unrelated single clips (independent mask only)")
+    p.add_argument("--mirror", action="store_true", help="augment with left/right mirroring")
+    p.add_argument("--yaws", type=int, default=1, help="augment with this many random vertical-axis turns")
+    a = p.parse_args(argv)
+    cfg = load_config(a.preset, a.config, a.set)
+    holdout = {h for h in a.holdout.split(",") if h}
+    pairs, _ = load_examples(a.data, holdout=holdout, independent_pairs=a.independent_pairs, seed=a.seed,
+                             seq_frames=cfg.train.seq_frames, smplx_model=a.smplx_model)
+    if not pairs:
+        raise ValueError("--data: no two-person training examples found")
+    steps = a.steps or _steps_from_epochs(len(pairs), cfg.train.batch_size, cfg.train.epochs)
+    last = train_dit(cfg, a.vae, pairs, Path(a.out), steps=steps, device=resolve_device(a.device), seed=a.seed,
+                     resume=a.resume, ckpt_every=a.ckpt_every, log_every=a.log_every, yaws=a.yaws,
+                     mirror=a.mirror)
+    print(json.dumps({"final": str(Path(a.out) / "final"), "steps": steps, **last}))
+    return 0

@@ -1,0 +1,152 @@
+"""Training loops on the tiny preset: the loss falls, resume is bit-for-bit, DDP equals one process."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from intercmdm_core.checkpoint import load_checkpoint
+from intercmdm_core.config import InterCMDMConfig
+from intercmdm_core.text import RandomTextEncoder
+from intercmdm_core.train import Example, apply_overrides, lr_at, rotate_features, train_dit, train_vae
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def synthetic_features(n=6, frames=60, seed=0):
+    """Smooth, low-rank random feature sequences [2, F, 262]: four sines mixed into 262 channels."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(frames)[:, None] / 30.0
+    mix = rng.normal(size=(4, 262))
+    out = []
+    for _ in range(n):
+        f = [np.sin(2 * np.pi * rng.uniform(0.3, 1.0, 4) * t + rng.uniform(0, 6, 4)) @ mix for _ in range(2)]
+        out.append(np.stack(f).astype(np.float32))
+    return out
+
+
+def tiny_cfg(**train):
+    cfg = InterCMDMConfig.preset("tiny")
+    sets = [f"train.{k}={json.dumps(v)}" for k, v in dict(vae_batch_size=16, batch_size=8, seq_frames=48,
+                                                            lr=3e-3, vae_lr=1e-2, **train).items()]
+    return apply_overrides(cfg, sets)
+
+
+def read_log(out):
+    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+
+
+def test_overrides_and_lr_schedule():
+    cfg = apply_overrides(InterCMDMConfig.preset("tiny"), ["dit.layers=3", "train.lr=0.5"])
+    assert cfg.dit.layers == 3 and cfg.train.lr == 0.5
+    with pytest.raises(ValueError, match="unknown setting"):
+        apply_overrides(cfg, ["dit.wings=1"])
+    assert lr_at(0, 100, 1.0) == 1.0 and lr_at(50, 100, 1.0) == pytest.approx(0.1)
+    assert lr_at(80, 100, 1.0) == pytest.approx(0.01)
+
+
+def test_rotate_features_keeps_heights_and_turns_positions():
+    f = synthetic_features(1)[0]
+    r = rotate_features(f, np.pi / 2)
+    pos, rpos = f[..., :66].reshape(2, -1, 22, 3), r[..., :66].reshape(2, -1, 22, 3)
+    assert np.allclose(pos[..., 1], rpos[..., 1])
+    assert np.allclose(rpos[..., 0], pos[..., 2], atol=1e-5) and np.allclose(rpos[..., 2], -pos[..., 0], atol=1e-5)
+    assert np.array_equal(f[..., 132:], r[..., 132:])
+
+
+def test_vae_and_dit_losses_fall_and_resume_is_exact(tmp_path):
+    cfg = tiny_cfg()
+    seqs = [p for f in synthetic_features() for p in f]
+    out = tmp_path / "vae"
+    train_vae(cfg, seqs, out, steps=80, ckpt_every=40, log_every=5, progress=False, mirror=False)
+    log = read_log(out)
+    assert np.mean([r["loss"] for r in log[-2:]]) < 0.92 * np.mean([r["loss"] for r in log[:2]])
+    _, _, extra, _ = load_checkpoint(out / "final")
+    assert extra["kind"] == "vae" and extra["latent_scale"] > 0
+
+    enc = RandomTextEncoder(16, 12, seed=0)
+    exs = [Example(f, f"caption {i % 3}") for i, f in enumerate(synthetic_features(seed=1))]
+    exs.append(Example(synthetic_features(1, seed=2)[0], "two clips", "independent"))
+    d1 = tmp_path / "dit_a"
+    train_dit(cfg, str(out / "final"), exs, d1, steps=60, ckpt_every=30, log_every=5, progress=False,
+              text_encoder=enc)
+    log = read_log(d1)
+    assert np.mean([r["loss"] for r in log[-3:]]) < 0.8 * np.mean([r["loss"] for r in log[:3]])
+    assert any(r["independent"] for r in log) and not all(r["independent"] for r in log)
+    # interrupted at step 30 and resumed == uninterrupted
+    d2 = tmp_path / "dit_b"
+    train_dit(cfg, str(out / "final"), exs, d2, steps=60, ckpt_every=30, log_every=5, progress=False,
+              text_encoder=enc)
+    # simulate the interruption: keep only the step-30 state by re-running 30 steps into d3
+    d3 = tmp_path / "dit_c"
+    train_dit(cfg, str(out / "final"), exs, d3, steps=60, ckpt_every=30, log_every=5, progress=False,
+              text_encoder=enc, stop_after=30)
+    train_dit(cfg, str(out / "final"), exs, d3, steps=60, ckpt_every=30, log_every=5, progress=False,
+              text_encoder=enc, resume=True)
+    a = load_checkpoint(d1 / "final")[1]
+    b = load_checkpoint(d2 / "final")[1]
+    c = load_checkpoint(d3 / "final")[1]
+    for k in a:
+        assert torch.equal(a[k], b[k]), k           # deterministic
+        assert torch.equal(a[k], c[k]), k           # resume is bit for bit
+
+
+def test_vae_resume_is_exact(tmp_path):
+    cfg = tiny_cfg()
+    seqs = [p for f in synthetic_features(3) for p in f]
+    a, b = tmp_path / "a", tmp_path / "b"
+    train_vae(cfg, seqs, a, steps=12, ckpt_every=6, progress=False, mirror=False)
+    train_vae(cfg, seqs, b, steps=12, ckpt_every=6, progress=False, mirror=False, stop_after=6)
+    train_vae(cfg, seqs, b, steps=12, ckpt_every=6, progress=False, mirror=False, resume=True)
+    ta, tb = load_checkpoint(a / "final")[1], load_checkpoint(b / "final")[1]
+    assert all(torch.equal(ta[k], tb[k]) for k in ta)
+
+
+DDP_SCRIPT = r"""
+import json, sys, numpy as np, torch
+sys.path.insert(0, sys.argv[1])
+torch.set_num_threads(1)
+from pathlib import Path
+from tests_ddp_helper import run
+run(Path(sys.argv[2]))
+"""
+
+HELPER = r'''
+import json, numpy as np, torch
+from intercmdm_core.text import RandomTextEncoder
+from intercmdm_core.train import Example, train_dit, apply_overrides
+from intercmdm_core.config import InterCMDMConfig
+from intercmdm_core.vae import TemporalVAE
+
+def run(out):
+    cfg = apply_overrides(InterCMDMConfig.preset("tiny"), ["train.batch_size=8", "train.seq_frames=48"])
+    rng = np.random.default_rng(0)
+    exs = [Example(rng.normal(size=(2, 50, 262)).astype(np.float32), f"c{i}") for i in range(6)]
+    torch.manual_seed(0)
+    vae = TemporalVAE(cfg.vae)
+    train_dit(cfg, None, exs, out, steps=3, log_every=1, ckpt_every=100, progress=False,
+              text_encoder=RandomTextEncoder(16, 12, seed=0), vae=vae, scale=1.0, device="cpu")
+'''
+
+
+def test_ddp_two_processes_match_one(tmp_path):
+    (tmp_path / "tests_ddp_helper.py").write_text(HELPER)
+    script = tmp_path / "ddp_run.py"
+    script.write_text(DDP_SCRIPT)
+    env = dict(os.environ, PYTHONPATH=f"{REPO}{os.pathsep}{tmp_path}", OMP_NUM_THREADS="1")
+    single = subprocess.run([sys.executable, str(script), str(tmp_path), str(tmp_path / "one")], env=env,
+                            capture_output=True, text=True, timeout=240)
+    assert single.returncode == 0, single.stderr[-2000:]
+    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                          "--master_port", "29533", str(script), str(tmp_path), str(tmp_path / "two")],
+                         env=env, capture_output=True, text=True, timeout=240)
+    assert ddp.returncode == 0, ddp.stderr[-2000:]
+    one = read_log(tmp_path / "one")
+    two = read_log(tmp_path / "two")
+    assert len(one) == len(two) == 3
+    for a, b in zip(one, two):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-5, abs=1e-6)
