@@ -1,0 +1,297 @@
+"""Causal temporal motion VAE: shapes, causality, streaming == full decode, training, normaliser."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from intercmdm_core.config import FEATURE_DIM, VAEConfig
+from intercmdm_core.vae import (CausalConv1d, FeatureNormalizer, StreamingDecoder, TemporalVAE,
+                                pad_to_multiple)
+
+torch.set_num_threads(1)
+
+
+def _randomized(seed=0, dtype=torch.float64, config=None):
+    """Tiny VAE whose every weight and bias is redrawn (nothing zero, nothing hidden)."""
+    torch.manual_seed(seed)
+    vae = TemporalVAE(config or VAEConfig.tiny()).to(dtype).eval()
+    with torch.no_grad():
+        for name, p in vae.named_parameters():
+            if p.dim() > 1:
+                fan_in = p.shape[1] * p.shape[2]
+                p.normal_(0.0, 1.2 / math.sqrt(fan_in))
+            else:
+                p.normal_(0.0, 0.2)
+            assert (p != 0).all(), name
+    return vae
+
+
+# ---------------------------------------------------------------------------------------------- shapes
+
+def test_shapes_and_leading_dims():
+    vae = _randomized(dtype=torch.float32)
+    x = torch.randn(3, 2, 20, FEATURE_DIM)
+    mu, logvar = vae.encode(x)
+    assert mu.shape == logvar.shape == (3, 2, 5, 16)
+    recon, mu2, _ = vae(x)
+    assert recon.shape == x.shape and torch.equal(mu, mu2)      # eval mode: z = mu
+    assert vae.decode(torch.randn(4, 7, 16)).shape == (4, 28, FEATURE_DIM)
+    # the person axis is only a batch axis
+    torch.testing.assert_close(vae.encode(x[:, 1])[0], mu[:, 1])
+
+
+def test_bad_lengths_and_padding_helper():
+    vae = _randomized(dtype=torch.float32)
+    with pytest.raises(ValueError, match="multiple of 4"):
+        vae.encode(torch.randn(1, 10, FEATURE_DIM))
+    with pytest.raises(ValueError, match="encode"):
+        vae.encode(torch.randn(1, 8, 5))
+    with pytest.raises(ValueError, match="decode"):
+        vae.decode(torch.randn(1, 2, 3))
+    x = torch.randn(2, 10, FEATURE_DIM)
+    xp, t = pad_to_multiple(x)
+    assert t == 10 and xp.shape == (2, 12, FEATURE_DIM)
+    assert torch.equal(xp[:, :10], x) and torch.equal(xp[:, 10], x[:, 9]) and torch.equal(xp[:, 11], x[:, 9])
+    assert vae.encode(xp)[0].shape == (2, 3, 16)
+    assert pad_to_multiple(xp)[0].shape == xp.shape               # already a multiple: unchanged
+
+
+def test_causal_conv_never_looks_ahead_and_sees_its_window():
+    torch.manual_seed(0)
+    for stride in (1, 2):
+        conv = CausalConv1d(3, 4, 3, stride=stride).double()
+        x = torch.randn(1, 3, 12, dtype=torch.float64)
+        y = conv(x)
+        assert y.shape[-1] == 12 // stride
+        for t in range(12):
+            x2 = x.clone()
+            x2[..., t] += 1.0
+            d = (conv(x2) - y).abs().amax(1)[0]
+            j = t // stride                                       # the output whose window holds t
+            assert torch.all(d[:j] == 0), (stride, t)
+            assert d[j] > 1e-6, (stride, t)
+
+
+def test_parameter_counts():
+    base = TemporalVAE(VAEConfig.base()).num_parameters()
+    demo = TemporalVAE(VAEConfig.demo()).num_parameters()
+    tiny = TemporalVAE(VAEConfig.tiny()).num_parameters()
+    # 7 convs + 2 ResNet blocks (2 convs each) per side at width 512: 15.27M (the paper: 76.29M)
+    assert 14e6 < base < 17e6
+    assert demo * 4 < 12e6          # a few MB in fp32
+    assert tiny < 200_000
+    assert base > demo > tiny
+
+
+# ------------------------------------------------------------------------------------------- causality
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_encoder_and_decoder_causality(seed):
+    vae = _randomized(seed)
+    g = torch.Generator().manual_seed(100 + seed)
+    T = 32
+    x = torch.randn(2, T, FEATURE_DIM, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        mu, logvar = vae.encode(x)
+        rec = vae.decode(mu)
+        for t in (0, 3, 5, 13, 18, 26, 31):
+            x2 = x.clone()
+            x2[:, t] += torch.randn(2, FEATURE_DIM, generator=g, dtype=torch.float64)
+            mu2, logvar2 = vae.encode(x2)
+            rec2 = vae.decode(mu2)
+            w = t // 4                                            # latent step / window of frame t
+            # no latent of an earlier window changes ...
+            assert torch.allclose(mu2[:, :w], mu[:, :w], rtol=0, atol=1e-12), t
+            assert torch.allclose(logvar2[:, :w], logvar[:, :w], rtol=0, atol=1e-12), t
+            # ... nor any decoded frame of an earlier window
+            assert torch.allclose(rec2[:, :4 * w], rec[:, :4 * w], rtol=0, atol=1e-12), t
+            # but the own window's latent and frames do change (the test can fail)
+            assert (mu2[:, w] - mu[:, w]).abs().max() > 1e-6, t
+            assert (rec2[:, 4 * w:4 * w + 4] - rec[:, 4 * w:4 * w + 4]).abs().amax(-1).min() > 1e-9, t
+
+
+def test_decoder_frame_depends_only_on_latents_up_to_its_window():
+    vae = _randomized(3)
+    g = torch.Generator().manual_seed(7)
+    z = torch.randn(1, 8, 16, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        rec = vae.decode(z)
+        for tau in range(8):
+            z2 = z.clone()
+            z2[:, tau] += 1.0
+            d = (vae.decode(z2) - rec).abs().amax(-1)[0]         # [32]
+            assert torch.all(d[:4 * tau] <= 1e-12), tau
+            assert torch.all(d[4 * tau:4 * tau + 4] > 1e-9), tau
+
+
+# ------------------------------------------------------------------------------------------- streaming
+
+CHUNKS = [1, 2, 3, 1, 4, 1]                   # 12 latent steps in uneven blocks
+
+
+def _stream_all(dec, z, chunks):
+    out, i = [], 0
+    for n in chunks:
+        out.append(dec.push(z[..., i:i + n, :]))
+        i += n
+    return torch.cat(out, dim=-2)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-6), (torch.float64, 1e-12)])
+def test_streaming_decoder_equals_full_decode(dtype, tol):
+    vae = _randomized(5, dtype=dtype)
+    g = torch.Generator().manual_seed(11)
+    z = torch.randn(2, 2, sum(CHUNKS), 16, generator=g).to(dtype)
+    with torch.no_grad():
+        full = vae.decode(z)
+        dec = vae.streaming_decoder((2, 2))
+        sizes = []
+        out = []
+        i = 0
+        for n in CHUNKS:
+            frames = dec.push(z[..., i:i + n, :])
+            assert frames.shape == (2, 2, 4 * n, FEATURE_DIM)
+            out.append(frames)
+            sizes.append(dec.state_numel())
+            i += n
+        streamed = torch.cat(out, dim=-2)
+    assert streamed.shape == full.shape
+    assert (streamed - full).abs().max().item() <= tol
+    assert len(set(sizes)) == 1                   # bounded state: it never grows
+    assert dec.frames_out == 4 * sum(CHUNKS)
+    # and the test can fail: latents pushed in another order give other frames
+    with torch.no_grad():
+        other = _stream_all(vae.streaming_decoder((2, 2)), z.flip(-2), CHUNKS)
+    assert (other - full).abs().max() > 1e-3
+
+
+def test_streaming_decoder_state_save_and_resume():
+    vae = _randomized(6)
+    z = torch.randn(3, 10, 16, dtype=torch.float64)
+    with torch.no_grad():
+        full = vae.decode(z)
+        dec = vae.streaming_decoder(3)
+        first = dec.push(z[:, :4])
+        saved = dec.state_dict()
+        assert all(torch.is_tensor(v) for v in saved.values())
+        dec.push(z[:, 4:6] * 5.0)                 # the original streamer moves on with other latents
+        resumed = StreamingDecoder(vae, 3)
+        resumed.load_state_dict(saved)
+        rest = resumed.push(z[:, 4:])
+    assert (torch.cat([first, rest], 1) - full).abs().max() <= 1e-12
+    assert resumed.frames_out == 40
+    bad = dict(saved)
+    key = next(k for k in bad if k != "steps")
+    bad[key] = bad[key][:1]
+    with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+        resumed.load_state_dict(bad)
+    with pytest.raises(ValueError, match="missing"):
+        resumed.load_state_dict({"steps": saved["steps"]})
+    with pytest.raises(ValueError, match="push"):
+        resumed.push(torch.randn(2, 1, 16, dtype=torch.float64))     # wrong batch
+
+
+def test_streaming_encoder_equals_full_encode():
+    vae = _randomized(8)
+    x = torch.randn(2, 24, FEATURE_DIM, dtype=torch.float64)
+    with torch.no_grad():
+        mu, logvar = vae.encode(x)
+        enc = vae.streaming_encoder(2)
+        parts = [enc.push(x[:, a:b]) for a, b in ((0, 4), (4, 12), (12, 24))]
+    assert (torch.cat([p[0] for p in parts], 1) - mu).abs().max() <= 1e-12
+    assert (torch.cat([p[1] for p in parts], 1) - logvar).abs().max() <= 1e-12
+    with pytest.raises(ValueError, match="multiple of 4"):
+        enc.push(x[:, :6])
+
+
+# ------------------------------------------------------------------------------------------ objective
+
+def test_loss_sums_people_and_respects_mask():
+    vae = _randomized(9, dtype=torch.float32)
+    x = torch.randn(2, 2, 8, FEATURE_DIM)
+    recon, mu, logvar = vae(x)
+    both = vae.loss_terms(x, recon, mu, logvar)
+    p1 = vae.loss_terms(x[:, 0], recon[:, 0], mu[:, 0], logvar[:, 0])
+    p2 = vae.loss_terms(x[:, 1], recon[:, 1], mu[:, 1], logvar[:, 1])
+    for k in ("loss", "rec", "kl"):
+        torch.testing.assert_close(both[k], p1[k] + p2[k])
+    torch.testing.assert_close(both["loss"], both["rec"] + vae.config.kl_weight * both["kl"])
+    # padded frames do not count
+    mask = torch.ones(2, 2, 8, dtype=torch.bool)
+    mask[..., 4:] = False
+    garbage = recon.clone()
+    garbage[..., 4:, :] += 100.0
+    masked = vae.loss_terms(x, garbage, mu, logvar, mask=mask)
+    ref = vae.loss_terms(x[..., :4, :], recon[..., :4, :], mu[..., :1, :], logvar[..., :1, :])
+    torch.testing.assert_close(masked["rec"], ref["rec"])
+    torch.testing.assert_close(masked["kl"], ref["kl"])
+    with pytest.raises(ValueError, match="recon"):
+        vae.loss(x, recon[..., :4, :], mu, logvar)
+
+
+def test_loss_decreases_in_30_steps():
+    torch.manual_seed(0)
+    vae = TemporalVAE(VAEConfig.tiny())
+    # low-rank smooth motion: 4 sinusoids per person mixed into 262 features
+    t = torch.arange(32, dtype=torch.float32) / 30.0
+    freq = torch.rand(8, 2, 1, 4) * 2 + 0.5
+    phase = torch.rand(8, 2, 1, 4) * 6.28
+    signals = torch.sin(2 * math.pi * freq * t[None, None, :, None] + phase)      # [8, 2, 32, 4]
+    x = signals @ torch.randn(4, FEATURE_DIM) * 0.5
+    opt = torch.optim.AdamW(vae.parameters(), lr=3e-3)
+    losses = []
+    vae.train()
+    for _ in range(30):
+        recon, mu, logvar = vae(x)
+        loss = vae.loss(x, recon, mu, logvar)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(vae.parameters(), 1.0)
+        opt.step()
+        losses.append(loss.item())
+    assert all(math.isfinite(v) for v in losses)
+    # the tiny deep conv stack starts slowly (from ~0.9, the data variance summed over 2 people);
+    # 30 steps give about -10%; a broken gradient path (or a wrong sign) gives no decrease
+    assert losses[-1] < 0.93 * losses[0], losses
+    assert np.mean(losses[-5:]) < np.mean(losses[:5])
+    vae.eval()
+    with torch.no_grad():
+        recon, mu, logvar = vae(x)
+    assert vae.loss_terms(x, recon, mu, logvar)["rec"] < 0.93 * losses[0]
+
+
+# ------------------------------------------------------------------------------------------ normaliser
+
+def test_feature_normalizer_fit_and_round_trip():
+    rng = np.random.default_rng(0)
+    seqs = []
+    for n in (17, 30, 5):
+        f = rng.normal(2.0, 3.0, size=(2, n, FEATURE_DIM)).astype(np.float32)
+        f[..., 10] = 1.5                                          # constant feature
+        f[..., 258:262] = (rng.random((2, n, 4)) < 0.02)          # rare contacts
+        f[..., 258] = 0.0                                         # a contact that never fires
+        seqs.append(f)
+    norm = FeatureNormalizer.fit(seqs)
+    allf = np.concatenate([s.reshape(-1, FEATURE_DIM) for s in seqs])
+    np.testing.assert_allclose(norm.mean.numpy(), allf.mean(0), rtol=1e-5, atol=1e-5)
+    assert norm.std[10].item() == pytest.approx(1e-2) and norm.std[258].item() == pytest.approx(1e-2)
+    assert torch.all(norm.std >= 1e-2)
+    x = torch.from_numpy(seqs[1])
+    xn = norm.normalize(x)
+    assert torch.isfinite(xn).all() and xn[..., 10].abs().max() < 1e-3
+    torch.testing.assert_close(norm.denormalize(xn), x, rtol=0, atol=1e-5)
+    z = norm.normalize(torch.from_numpy(allf))[:, :10]
+    assert z.mean(0).abs().max() < 1e-4 and (z.std(0) - 1).abs().max() < 1e-2
+    # the statistics travel with the VAE's state_dict
+    vae = TemporalVAE(VAEConfig.tiny())
+    vae.set_normalizer(norm)
+    other = TemporalVAE(VAEConfig.tiny())
+    other.load_state_dict(vae.state_dict())
+    assert torch.equal(other.normalizer.std, norm.std) and torch.equal(other.normalizer.mean, norm.mean)
+    with pytest.raises(ValueError, match=r"features_list\[1\]"):
+        FeatureNormalizer.fit([np.zeros((4, 262)), np.zeros((4, 5))])
+    with pytest.raises(ValueError, match="no frames"):
+        FeatureNormalizer.fit([])
+    with pytest.raises(ValueError, match="expected 262"):
+        norm.normalize(torch.zeros(3, 5))
