@@ -60,7 +60,7 @@ class DiTConfig:
 
     @classmethod
     def demo(cls) -> "DiTConfig":
-        return cls(hidden=256, layers=4, heads=4, text_dim=384)
+        return cls(hidden=192, layers=4, heads=4, text_dim=384)
 
     @classmethod
     def tiny(cls) -> "DiTConfig":

@@ -3,12 +3,10 @@
 Layout of one feature frame (``FEATURE_DIM = 262``), for frames ``t = 0 .. T-2`` of a motion of ``T``
 frames:
 
-======== ====================================================================================
-[0:66]   positions of the 22 joints at frame t, metres (canonical frame), joint-major (x, y, z)
-[66:132] velocities ``pos[t+1] - pos[t]`` (per frame, not per second), metres
-[132:258] 6D rotations (first two matrix columns) of the local rotations of joints 1..21
-[258:262] foot contacts (0/1) of joints 7, 10 (left ankle, left toe) then 8, 11 (right)
-======== ====================================================================================
+- ``[0:66]``    positions of the 22 joints at frame t, metres, joint-major (x, y, z);
+- ``[66:132]``  velocities ``pos[t+1] - pos[t]`` (per frame, not per second), metres;
+- ``[132:258]`` 6D rotations (first two matrix columns) of the local rotations of joints 1..21;
+- ``[258:262]`` foot contacts (0/1) of joints 7, 10 (left ankle, left toe) then 8, 11 (right).
 
 All motion is 30 fps, metres, y-up, facing +Z, left +X (docs/ARCHITECTURE.md).
 
@@ -18,7 +16,9 @@ children (``skeleton.RAW_OFFSETS``) in ``j``'s parent frame; the global rotation
 ``G_j = G_parent(j) @ R_j``. Joint 0 holds the global root rotation, a rotation about +y taken from the
 facing (as HumanML3D does). The other joints get the shortest-arc *swing* that points their rest
 direction at their child (no twist); joints without a child in the 22-joint tree (feet, head, wrists)
-get the identity. InterHuman files carry SMPL's own 6D rotations; pass them to ``encode(rot6d=...)``.
+get the identity. (HumanML3D's own IK stores each swing at the *child's* index; we store it at the
+joint that turns, which is what SMPL's pose parameters, InterHuman's 6D and a Blender pose bone mean.)
+InterHuman files carry SMPL's own 6D rotations; pass them to ``encode(rot6d=...)``.
 As in InterGen, the 6D part is not rotated into the canonical frame (it is local, joints 1..21 only),
 so take the heading from positions, never from the 6D part.
 
@@ -172,7 +172,7 @@ def foot_contacts(joints, threshold: float = FEET_THRESHOLD, heights=FOOT_HEIGHT
     feet = j[..., fid, :]
     disp2 = np.sum((feet[..., 1:, :, :] - feet[..., :-1, :, :]) ** 2, axis=-1)
     h = np.array(list(heights) * 2)
-    return ((disp2 < 2 * threshold) & (feet[..., :-1, :, 1] < h)).astype(np.float64)
+    return ((disp2 < threshold) & (feet[..., :-1, :, 1] < h)).astype(np.float64)
 
 
 # ----------------------------------------------------------------------------- inverse kinematics
@@ -190,8 +190,10 @@ def joints_to_local_rotations(joints) -> np.ndarray:
     Joint 0: the global root rotation about +y from the facing. Joint j > 0: the shortest-arc swing,
     in j's parent frame, that turns the rest direction of j's primary child (``skeleton.RAW_OFFSETS``,
     ``skeleton.PRIMARY_CHILD``) onto the observed bone direction; identity for joints without a child
-    and for zero-length bones. FK with ``local_rotations_to_joints`` reproduces every bone direction
-    along the kinematic chains.
+    and for zero-length bones. FK with ``local_rotations_to_joints`` reproduces the direction of every
+    bone from a joint to its primary child; the bones that leave the pelvis (to the hips and spine1)
+    and spine3 (to the collars) follow the rotation of their multi-child parent instead (swing-only
+    IK has no twist).
     """
     j = _joints_array(joints)
     lead = j.shape[:-2]

@@ -102,27 +102,22 @@ def load_examples(specs: list[str], *, holdout: set[str] = frozenset(), independ
                 for r in make_indep(single_recs, seed, independent_pairs, max_frames=seq_frames + 1):
                     pairs.append(Example(r["features"], r["caption"], "independent", r["name"]))
         elif kind == "interhuman":
-            from .data.interhuman import PairDataset
-            ds = PairDataset(path, split="train", seq_frames=seq_frames)
-            for i in range(len(ds)):
-                item = ds.sequence(i) if hasattr(ds, "sequence") else ds[i]
-                pairs.append(_example_from_item(item))
+            from .data.interhuman import InterHumanDataset
+            ds = InterHumanDataset(path, split="train", seq_frames=seq_frames)
+            pairs += [ex for seq in ds.sequences() for ex in _examples_from_sequence(seq)]
         elif kind == "interx":
             from .data.interx import InterXDataset
-            ds = InterXDataset(path, split="train", smplx_model=smplx_model)
-            for i in range(len(ds)):
-                pairs.append(_example_from_item(ds[i]))
+            ds = InterXDataset(path, split="train", seq_frames=seq_frames, smplx_model_path=smplx_model)
+            pairs += [ex for seq in ds.sequences() for ex in _examples_from_sequence(seq)]
         else:
             raise ValueError(f"--data: unknown dataset kind {kind!r}; use cmu, interhuman or interx")
     return pairs, singles
 
 
-def _example_from_item(item) -> Example:
-    if isinstance(item, dict):
-        f, cap = item["features"], item.get("caption") or item.get("captions", [""])[0]
-    else:
-        f, cap = item.features, (item.captions[0] if getattr(item, "captions", None) else item.caption)
-    return Example(np.asarray(f, np.float32), str(cap))
+def _examples_from_sequence(seq) -> list[Example]:
+    """One Example per caption of a loaded InterHuman / Inter-X sequence (they share the features)."""
+    f = np.asarray(seq.features, np.float32)
+    return [Example(f, str(c), None, str(seq.id)) for c in (seq.captions or [""])]
 
 
 def rotate_features(f: np.ndarray, yaw: float) -> np.ndarray:

@@ -415,4 +415,8 @@ def test_real_data_check(shared_data):
     # SOURCES.md says 58 single clips; the folder and CLIPS.tsv hold 57
     assert rep["singles"]["sequences"] == 57
     assert rep["singles"]["minutes"] == pytest.approx(6.77, abs=0.02)
-    assert rep["pairs"]["max_joint_step_m"] < 0.2
+    assert rep["pairs"]["max_joint_step_m"] < 0.2 and rep["pairs"]["suspect"] == []
+    # source glitches are reported, not dropped: 003_02's right wrist jumps 0.69 m in one frame
+    suspect = {s["name"]: s for s in rep["singles"]["suspect"]}
+    assert suspect["003_02"]["max_joint_step_m"] == pytest.approx(0.69, abs=0.02)
+    assert "002_01" not in suspect

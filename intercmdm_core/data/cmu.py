@@ -154,10 +154,22 @@ def load_cmu_singles(root, with_features: bool = True) -> list:
     return records
 
 
+GLITCH_STEP_M = 0.3     # a joint moving more than this in one 30 fps frame (9 m/s) is suspect
+
+
 def _summary(records: list, rejected: list, people: int) -> dict:
     frames = int(sum(r["frames"] for r in records))
-    steps = [float(np.linalg.norm(np.diff(r["joints"], axis=-3), axis=-1).max())
-             for r in records if r["frames"] > 1]
+    steps, suspect = [], []
+    for r in records:
+        if r["frames"] < 2:
+            continue
+        step = np.linalg.norm(np.diff(r["joints"], axis=-3), axis=-1)     # [..., T-1, 22]
+        per_frame = step.reshape(-1, step.shape[-2], step.shape[-1]).max(axis=(0, 2))
+        steps.append(float(per_frame.max()))
+        n_over = int((per_frame > GLITCH_STEP_M).sum())
+        if n_over:
+            suspect.append({"name": r["name"], "max_joint_step_m": round(float(per_frame.max()), 3),
+                            "frames_over": n_over})
     return {
         "sequences": len(records),
         "people": people * len(records),
@@ -165,6 +177,7 @@ def _summary(records: list, rejected: list, people: int) -> dict:
         "minutes": round(frames / FPS / 60.0, 3),
         "fps": FPS,
         "max_joint_step_m": round(max(steps), 3) if steps else 0.0,
+        "suspect": suspect,
         "rejected": rejected,
     }
 
@@ -172,8 +185,9 @@ def _summary(records: list, rejected: list, people: int) -> dict:
 def data_check(root) -> dict:
     """Load everything under ``root`` (``shared/data/cmu``) and report, per dataset (``pairs``,
     ``singles``): sequence count, people, frames at 30 fps, total minutes, the largest per-frame
-    joint step (m, a glitch indicator) and the rejected files ``[{"file", "reason"}]``. A broken file
-    or a missing list is reported, never raised."""
+    joint step (m), the ``suspect`` sequences whose joints jump more than ``GLITCH_STEP_M`` in a
+    frame (kept: real data has glitches) and the rejected files ``[{"file", "reason"}]``. A broken
+    file or a missing list is reported, never raised."""
     r = _cmu_root(root)
     out = {"root": str(r)}
     for key, loader, people in (("pairs", _load_pairs, 2), ("singles", _load_singles, 1)):
@@ -230,3 +244,12 @@ def independent_pairs(singles: list, rng, n: int, *, offset: float = 1.5, random
             "frames": T,
         })
     return out
+
+
+if __name__ == "__main__":          # python -m intercmdm_core.data.cmu ../shared/data/cmu
+    import json
+    import sys
+
+    if len(sys.argv) != 2:
+        sys.exit("usage: python -m intercmdm_core.data.cmu <shared/data/cmu>")
+    print(json.dumps(data_check(sys.argv[1]), indent=2))
