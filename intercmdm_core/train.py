@@ -519,7 +519,11 @@ def cmd_train_dit(argv):
                    help="CMU: this many pairs of two unrelated single clips (independent mask only)")
     p.add_argument("--mirror", action="store_true", help="augment with left/right mirroring")
     p.add_argument("--yaws", type=int, default=1, help="augment with this many random vertical-axis turns")
+    p.add_argument("--independent-fraction", type=float, default=None,
+                   help="share of steps drawn from the independent-only pairs (default: their share of the data)")
     a = p.parse_args(argv)
+    if a.independent_fraction is not None and not 0.0 <= a.independent_fraction <= 1.0:
+        raise ValueError("--independent-fraction: must be between 0 and 1")
     cfg = load_config(a.preset, a.config, a.set)
     holdout = {h for h in a.holdout.split(",") if h}
     pairs, _ = load_examples(a.data, holdout=holdout, independent_pairs=a.independent_pairs, seed=a.seed,
@@ -529,6 +533,6 @@ def cmd_train_dit(argv):
     steps = a.steps or _steps_from_epochs(len(pairs), cfg.train.batch_size, cfg.train.epochs)
     last = train_dit(cfg, a.vae, pairs, Path(a.out), steps=steps, device=resolve_device(a.device), seed=a.seed,
                      resume=a.resume, ckpt_every=a.ckpt_every, log_every=a.log_every, yaws=a.yaws,
-                     mirror=a.mirror)
+                     mirror=a.mirror, independent_fraction=a.independent_fraction)
     print(json.dumps({"final": str(Path(a.out) / "final"), "steps": steps, **last}))
     return 0
