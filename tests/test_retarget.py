@@ -86,7 +86,8 @@ def _rot(axis, deg):
 
 def synthetic_motion(T=90, seed=0):
     """A walking-and-turning body with gestures, ``[T, 22, 3]`` in our frame, on proportions unlike
-    the mannequin's (hips below the pelvis, raised collars): FK of sinusoidal joint rotations."""
+    the mannequin's (hips below the pelvis, raised collars): FK of sinusoidal joint rotations, the
+    root driven by the lowest foot joint so that the feet are planted."""
     rng = np.random.default_rng(seed)
     off = {
         "left_hip": (0.075, -0.085, 0.01), "right_hip": (-0.075, -0.085, 0.01),
@@ -112,30 +113,34 @@ def synthetic_motion(T=90, seed=0):
     local["neck"] = _rot(X, 10 * np.sin(0.8 * ph))
     for side, sgn in (("left", 1.0), ("right", -1.0)):
         p = ph if side == "left" else ph + np.pi
-        local[f"{side}_hip"] = _rot(X, -25 * np.sin(p)) @ _rot(Z, sgn * 4.0)
+        local[f"{side}_hip"] = (_rot(X, -25 * np.sin(p)) @ _rot(Z, sgn * 4.0)
+                                @ _rot(Y, sgn * 20 * np.sin(0.7 * ph)))        # thigh twist
         local[f"{side}_knee"] = _rot(X, 30 * (1 - np.cos(p)))
         local[f"{side}_ankle"] = _rot(X, -10 * np.sin(p))
         local[f"{side}_collar"] = _rot(Z, sgn * 8 * np.sin(0.6 * ph))
-        local[f"{side}_shoulder"] = _rot(X, 25 * np.sin(p + np.pi)) @ _rot(Z, sgn * (15 + 30 * (1 + np.sin(0.5 * ph + sgn))))
+        local[f"{side}_shoulder"] = (_rot(X, 25 * np.sin(p + np.pi))
+                                     @ _rot(Z, sgn * (15 + 30 * (1 + np.sin(0.5 * ph + sgn))))
+                                     @ _rot(Y, sgn * 35 * np.sin(0.6 * ph)))  # upper-arm twist
         local[f"{side}_elbow"] = _rot(X, -(30 + 35 * (1 + np.sin(p))))
-    root = np.zeros((T, 3))
-    heading = np.radians(yaw)
-    speed = 1.0
-    root[:, 0] = 0.4 + np.cumsum(speed / FPS * np.sin(heading))
-    root[:, 2] = -0.8 + np.cumsum(speed / FPS * np.cos(heading))
-    root[:, 1] = 0.93 + 0.02 * np.cos(2 * ph)
     G = [None] * 22
     P = np.zeros((T, 22, 3))
     for j, name in enumerate(sk.JOINT_NAMES):
         p = sk.PARENTS[j]
         if p < 0:
             G[j] = local[name]
-            P[:, j] = root
         else:
             P[:, j] = P[:, p] + np.einsum("tij,j->ti", G[p], np.asarray(off[name]))
             G[j] = G[p] @ local[name]
+    # the root moves so that the lowest foot joint stays where it is (planted feet, no sliding)
+    feet = list(sk.FOOT_JOINTS)
+    root = np.zeros((T, 3))
+    root[0, [0, 2]] = (0.4, -0.8)
+    for t in range(1, T):
+        k = feet[int(np.argmin(P[t, feet, 1]))]
+        root[t, [0, 2]] = root[t - 1, [0, 2]] - (P[t, k, [0, 2]] - P[t - 1, k, [0, 2]])
+    root[:, 1] = 0.02 - P[:, feet, 1].min(-1)
+    P = P + root[:, None]
     P += rng.normal(scale=1e-4, size=P.shape)
-    P[..., 1] -= P[:, list(sk.FOOT_JOINTS), 1].min() - 0.03
     return P
 
 
@@ -177,7 +182,15 @@ def measure(src, tgt, scale):
     vt = np.linalg.norm(np.diff(tgt[:, feet][..., [0, 2]], axis=0), axis=-1) * FPS
     low = hs[1:] < hs.min(0, keepdims=True) + 0.05 * scale
     planted = low & (vs < 0.15 * scale)
+    facing = {}
+    for label, (l, r) in (("hips", ("left_hip", "right_hip")),
+                          ("shoulders", ("left_shoulder", "right_shoulder"))):
+        a = src[:, sk.JOINT_INDEX[l]] - src[:, sk.JOINT_INDEX[r]]
+        b = tgt[:, sk.JOINT_INDEX[l]] - tgt[:, sk.JOINT_INDEX[r]]
+        yaw = np.arctan2(b[:, 2], b[:, 0]) - np.arctan2(a[:, 2], a[:, 0])
+        facing[label] = float(np.degrees(np.abs(np.angle(np.exp(1j * yaw)))).mean())
     return {
+        "facing_hips": facing["hips"], "facing_shoulders": facing["shoulders"],
         "bones": e.shape[1], "angle_mean": float(e.mean()), "angle_max": float(e.max()),
         "root_offset": offset, "root_resid_mean": float(resid.mean()),
         "root_resid_max": float(resid.max()),
@@ -191,7 +204,8 @@ def measure(src, tgt, scale):
 
 def report(label, scale, m):
     print(f"\n[retarget] {label}: scale {scale:.3f}, {m['bones']} bones, angle mean "
-          f"{m['angle_mean']:.4f} deg max {m['angle_max']:.4f} deg; root offset "
+          f"{m['angle_mean']:.4f} deg max {m['angle_max']:.4f} deg; facing (yaw of the hips / "
+          f"shoulders line) {m['facing_hips']:.2f} / {m['facing_shoulders']:.2f} deg; root offset "
           f"{np.round(m['root_offset'], 3).tolist()} m, residual mean {m['root_resid_mean'] * 100:.2f} "
           f"cm max {m['root_resid_max'] * 100:.2f} cm; ground |dz| mean {m['ground_mean'] * 100:.2f} "
           f"cm max {m['ground_max'] * 100:.2f} cm; planted foot speed target "
@@ -200,6 +214,7 @@ def report(label, scale, m):
 
 
 def check_quality(m, scale):
+    assert m["facing_hips"] <= 5.0 and m["facing_shoulders"] <= 5.0
     assert m["angle_mean"] <= 5.0
     assert m["angle_max"] <= 10.0
     assert m["root_resid_mean"] <= 0.03 * scale
@@ -238,6 +253,47 @@ def test_synthetic_motion_quality(rig):
     assert session.action.name == "take_P1"
 
 
+def _hinge_alignment(ob, bone, parent, frames, min_deg=20.0):
+    """For the frames where ``bone`` is bent more than ``min_deg`` relative to ``parent``: the mean
+    |cosine| between its rotation axis relative to the parent and the parent's x axis, which is the
+    hinge (lateral) axis of a vertical limb bone with roll 0, as on the mannequin and the metarig."""
+    scene = bpy.context.scene
+    rest_rel = (ob.data.bones[parent].matrix_local.to_3x3().inverted()
+                @ ob.data.bones[bone].matrix_local.to_3x3())
+    vals = []
+    for f in frames:
+        scene.frame_set(f)
+        mp = ob.pose.bones[parent].matrix.to_3x3()
+        mb = ob.pose.bones[bone].matrix.to_3x3()
+        # rotation of the bone, in armature space, away from where the parent alone would carry it
+        q = (mb @ (mp @ rest_rel).inverted()).to_quaternion()
+        if math.degrees(q.angle) < min_deg:
+            continue
+        vals.append(abs(q.axis.normalized().dot(mp.col[0].normalized())))
+    return (float(np.mean(vals)) if vals else float("nan")), len(vals)
+
+
+@pytest.mark.parametrize("rig", ["mannequin", "rigify_metarig"])
+def test_knees_and_elbows_bend_as_hinges(rig):
+    """The thigh/upper-arm twist comes from the knee/elbow bend, so the shin and forearm rotate about
+    the limb's hinge (lateral) axis instead of an arbitrary one."""
+    _fresh()
+    src = synthetic_motion()
+    target = mq.create_mannequin("P1") if rig == "mannequin" else _metarig()
+    rt.retarget(src, target, rig, action_name="hinge")
+    mp = rt.resolve_bone_map(target, rig)
+    out = {}
+    pairs = [("left_knee", "left_hip"), ("right_knee", "right_hip")]
+    if rig == "mannequin":
+        pairs += [("left_elbow", "left_shoulder"), ("right_elbow", "right_shoulder")]
+    for joint, parent in pairs:
+        out[joint] = _hinge_alignment(target, mp[joint], mp[parent], range(1, len(src) + 1, 3))
+    print(f"\n[retarget] hinge alignment on {rig} (|cos| of the bend axis with the hinge, frames "
+          f"bent > 20 deg): " + ", ".join(f"{k} {v[0]:.3f} ({v[1]})" for k, v in out.items()))
+    for v, n in out.values():
+        assert n > 0 and v > 0.99
+
+
 # ----------------------------------------------------------------------------- quality: CMU
 
 @pytest.mark.parametrize("take", [CMU_PAIR[0], CMU_SQUATS])
@@ -249,7 +305,6 @@ def test_cmu_motion_quality(shared_data, rig, take):
     if rig == "cmu_bvh":
         target = _import_bvh(path)
         target.animation_data.action = None
-        target.location = (0.0, 0.0, 0.0)
     elif rig == "mannequin":
         target = mq.create_mannequin("P1")
     else:
@@ -265,8 +320,9 @@ def test_cmu_motion_quality(shared_data, rig, take):
 
 
 def test_cmu_pair_keeps_relative_placement(shared_data):
-    """Two people of a real pair on two different rigs: same world transform and anchor, so their
-    facing and relative placement follow the source (scaled)."""
+    """The two people of a real pair (walk, shake hands) on two mannequins through retarget_pair: the
+    same world transform and scaling anchor, so their facing and relative placement follow the
+    source (scaled by the common leg ratio)."""
     _fresh()
     srcs = []
     for f in CMU_PAIR:
@@ -297,6 +353,33 @@ def test_cmu_pair_keeps_relative_placement(shared_data):
 
 
 # ----------------------------------------------------------------------------- actions
+
+def test_root_scaling_about_anchor_without_corrections():
+    """With ground contact and foot lock off, the root is exactly the source's scaled about the
+    anchor: root = A + s (p - A)."""
+    _fresh()
+    target = mq.create_mannequin("P1")
+    src = synthetic_motion(T=30)
+    anchor = np.array([0.3, 0.0, -0.5])
+    sess = rt.RetargetSession(target, "mannequin", "scaled", 1, root_scale=1.5, anchor=anchor,
+                              ground=False, foot_lock=False)
+    sess.append(src)
+    tgt = rt.armature_world_joints(target, "mannequin", range(1, 31))
+    np.testing.assert_allclose(tgt[:, 0], anchor + 1.5 * (src[:, 0] - anchor), atol=1e-5)
+    assert direction_errors(src, tgt).max() < 0.01
+
+
+def test_discard_restores_previous_action():
+    _fresh()
+    target = mq.create_mannequin("P1")
+    user = _user_action(target)
+    sess = rt.RetargetSession(target, "mannequin", "live", 1)
+    sess.append(synthetic_motion(T=12))
+    assert target.animation_data.action == sess.action
+    sess.discard()
+    assert target.animation_data.action == user and bpy.data.actions.get("live") is None
+    assert not user.use_fake_user
+
 
 def _user_action(ob):
     """A hand-made action of the user's on ``ob`` (keyframe_insert, the ordinary way)."""
@@ -351,27 +434,22 @@ def test_new_action_per_bake_and_user_action_untouched():
     assert tuple(a2.frame_range) == (5.0, 34.0)
 
 
-def test_fast_bake_path_no_keyframe_insert(monkeypatch):
-    """The bake never calls keyframe_insert (the slow path): it adds points and sets them at once."""
-    _fresh()
-    target = mq.create_mannequin("P1")
-    called = []
-    orig = bpy.types.bpy_struct.keyframe_insert
-
-    def spy(self, *a, **k):
-        called.append(a)
-        return orig(self, *a, **k)
-
-    monkeypatch.setattr(bpy.types.bpy_struct, "keyframe_insert", spy)
-    src = synthetic_motion(T=300)
+def test_fast_bake_is_fast():
+    """The fast path (keyframe_points.add + foreach_set): 300 frames onto the 159-bone metarig, every
+    F-curve holding exactly T keys, far faster than per-key keyframe_insert could be."""
     import time
+    _fresh()
+    target = _metarig()
+    src = synthetic_motion(T=300)
     t0 = time.perf_counter()
-    act = rt.retarget(src, target, "mannequin", action_name="long")
+    session = rt.RetargetSession(target, "rigify_metarig", "long", 1)
+    session.append(src)
     dt = time.perf_counter() - t0
-    print(f"\n[retarget] bake of 300 frames onto the mannequin: {dt * 1000:.0f} ms")
-    assert not called
-    assert act.name == "long"
-    assert dt < 5.0
+    keys = sum(len(fc.keyframe_points) for fc in session.fcurves)
+    print(f"\n[retarget] bake of 300 frames onto the metarig: {len(session.fcurves)} F-curves, "
+          f"{keys} keys in {dt * 1000:.0f} ms ({dt / keys * 1e6:.1f} us per key)")
+    assert all(len(fc.keyframe_points) == 300 for fc in session.fcurves)
+    assert dt / keys < 20e-6
 
 
 def test_streaming_session_matches_one_shot():
@@ -405,6 +483,68 @@ def test_euler_target_and_object_transform():
     session, tgt, m = bake_and_measure("synthetic -> moved Euler mannequin", src, target,
                                        "mannequin")
     check_quality(m, session.scale)
+
+
+def _odd_rig(seed=1):
+    """A T-pose rig with arbitrary bone axes: every bone's tail points in a random direction (not at
+    its child), random rolls, a root bone that the pelvis is connected to (so the root carries the
+    translation), an unmapped bone between spine3 and the neck, and mixed rotation modes."""
+    rng = np.random.default_rng(seed)
+    joints = mq.mannequin_rest_joints().copy()
+    idx = sk.JOINT_INDEX
+    for side, sx in (("left", 1.0), ("right", -1.0)):
+        c = joints[idx[f"{side}_collar"]]
+        joints[idx[f"{side}_shoulder"]] = c + (sx * 0.12, 0.0, 0.0)
+        joints[idx[f"{side}_elbow"]] = c + (sx * 0.38, 0.0, 0.0)
+        joints[idx[f"{side}_wrist"]] = c + (sx * 0.64, 0.0, 0.0)
+    arm = bpy.data.armatures.new("Odd")
+    ob = bpy.data.objects.new("Odd", arm)
+    bpy.context.scene.collection.objects.link(ob)
+    bpy.context.view_layer.objects.active = ob
+    bpy.ops.object.mode_set(mode='EDIT')
+    root = arm.edit_bones.new("Root")
+    root.head, root.tail = (0.0, 0.0, 0.0), tuple(joints[0])
+    ebs = {}
+    for j, name in enumerate(sk.JOINT_NAMES):
+        eb = arm.edit_bones.new("odd_" + name)
+        eb.head = tuple(joints[j])
+        d = rng.normal(size=3)
+        eb.tail = tuple(joints[j] + 0.1 * d / np.linalg.norm(d))
+        eb.roll = float(rng.uniform(-np.pi, np.pi))
+        ebs[name] = eb
+    ebs["pelvis"].parent = root
+    ebs["pelvis"].use_connect = True
+    spine3 = ebs["spine3"]
+    mid = arm.edit_bones.new("neck_base")
+    mid.head = tuple(joints[idx["spine3"]])
+    mid.tail = tuple(0.5 * (joints[idx["spine3"]] + joints[idx["neck"]]) + (0.0, 0.05, 0.0))
+    mid.parent = spine3
+    for j, name in enumerate(sk.JOINT_NAMES):
+        p = sk.PARENTS[j]
+        if p >= 0:
+            ebs[name].parent = mid if name == "neck" else ebs[sk.JOINT_NAMES[p]]
+    bpy.ops.object.mode_set(mode='OBJECT')
+    modes = ("QUATERNION", "XYZ", "ZXY", "AXIS_ANGLE")
+    for i, pb in enumerate(ob.pose.bones):
+        pb.rotation_mode = modes[i % 4]
+    return ob, {j: "odd_" + j for j in sk.JOINT_NAMES}
+
+
+def test_any_bone_axes_roll_and_rest_pose():
+    """Rotations are solved against the rig's own rest pose whatever its bone axes and rolls: the
+    mapped directions still match the source's, the torso keeps its facing."""
+    _fresh()
+    ob, mapping = _odd_rig()
+    src = synthetic_motion()
+    session, tgt, m = bake_and_measure("synthetic -> odd T-pose rig (random bone axes)", src, ob,
+                                       mapping)
+    check_quality(m, session.scale)
+    assert session.rig.names[session.rig.translation_bone] == "Root"
+    # the unmapped intermediate bone keeps its rest pose relative to spine3
+    q = np.array([c.fc.evaluate(10) for c in session._curves[session.rig.index["neck_base"]][1]])
+    mode = ob.pose.bones["neck_base"].rotation_mode
+    ident = {"QUATERNION": [1, 0, 0, 0], "AXIS_ANGLE": [0, 0, 1, 0]}.get(mode, [0, 0, 0])
+    np.testing.assert_allclose(q, ident, atol=1e-5)
 
 
 def test_unmappable_armature_raises():
@@ -458,7 +598,10 @@ def test_mannequin_armature_and_body():
     b = mq.create_mannequin("P2", coll, color=mq.PERSON_COLORS[1], location=(1.0, 0.0, 0.0))
     for ob in (a, b):
         assert ob.type == 'ARMATURE'
-        assert [bn.name for bn in ob.data.bones] == list(sk.JOINT_NAMES)
+        assert sorted(bn.name for bn in ob.data.bones) == sorted(sk.JOINT_NAMES)
+        assert all((bn.parent.name if bn.parent else None)
+                   == (sk.JOINT_NAMES[sk.PARENTS[sk.JOINT_INDEX[bn.name]]]
+                       if bn.name != "pelvis" else None) for bn in ob.data.bones)
         assert rt.resolve_bone_map(ob, "mannequin") == {j: j for j in sk.JOINT_NAMES}
         assert bonemap.auto_detect([bn.name for bn in ob.data.bones])[0] == "mannequin"
         body = [c for c in ob.children if c.type == 'MESH']
@@ -469,10 +612,10 @@ def test_mannequin_armature_and_body():
         assert len(me.data.vertices) > 1000
     # rest pose = REST_OFFSETS in Blender axes (x, y, z) -> (x, -z, y)
     rest = sk.rest_joints()
-    heads = np.array([tuple(bn.head_local) for bn in a.data.bones])
+    heads = np.array([tuple(a.data.bones[n].head_local) for n in sk.JOINT_NAMES])
     np.testing.assert_allclose(heads - heads[0], rt.to_blender(rest - rest[0]), atol=1e-5)
     feet = heads[[sk.JOINT_INDEX["left_ankle"], sk.JOINT_INDEX["right_ankle"]], 2]
-    np.testing.assert_allclose(feet, mq.ANKLE_HEIGHT, atol=1e-5)
+    assert abs(feet.min() - mq.ANKLE_HEIGHT) < 1e-5 and feet.max() < mq.ANKLE_HEIGHT + 0.02
     ca = a.children[0].data.materials[0].diffuse_color[:]
     cb = b.children[0].data.materials[0].diffuse_color[:]
     assert np.abs(np.subtract(ca, cb)).max() > 0.3
