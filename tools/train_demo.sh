@@ -6,7 +6,7 @@ cd "$(dirname "$0")/.."
 CMU=${CMU:-../shared/data/cmu}
 PY=${PY:-.venv/bin/python}
 HOLDOUT="20_05+21_05,007_10,005_16,006_09,002_03"   # kept out of training, used for the recon numbers
-$PY -m intercmdm_core train-vae --data cmu:$CMU --out runs/demo_vae --preset demo --steps 4000 \
+$PY -m intercmdm_core train-vae --data cmu:$CMU --out runs/demo_vae --preset demo --steps 2000 \
     --ckpt-every 250 --log-every 25 --device auto --holdout "$HOLDOUT" \
     --set train.vae_batch_size=64 --set train.vae_lr=0.0005
 $PY -m intercmdm_core train-dit --data cmu:$CMU --vae runs/demo_vae/final --out runs/demo_dit --preset demo \
