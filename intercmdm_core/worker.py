@@ -23,12 +23,12 @@ import sys
 import threading
 import traceback
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 PROTOCOL_VERSION = 1
 _DEPENDENCIES = ("torch", "numpy", "safetensors", "tqdm", "transformers")
-_FIX = ("Install them with the add-on's 'Install dependencies' button, or choose a Python that has torch in "
-        "the add-on preferences (or pip install torch numpy safetensors tqdm transformers)")
+_FIX = ("Press 'Install dependencies' in the add-on preferences (Edit > Preferences > Add-ons > InterCMDM), or "
+        "choose a Python that has torch there (pip install torch numpy safetensors tqdm transformers)")
 TINY_CHECKPOINT = "builtin:tiny"   # a random-weight tiny model (tests); null/"" = the bundled demo checkpoint
 
 _GEN_KEYS = {"cmd", "id", "timeline", "checkpoint", "device", "steps", "cfg_scale", "seed", "mask", "delta",
@@ -177,8 +177,8 @@ class Worker:
         if "timeline" not in req:
             raise RequestError("bad_request", f'{cmd} needs a "timeline" ({{"segments": [...]}})')
 
-        np = _import_numpy()
         pipeline = _import_pipeline()
+        np = _import_numpy()
         from .timeline import parse_timeline
 
         timeline_data = req["timeline"]
@@ -395,11 +395,10 @@ def _timeline_frames(timeline, pipe=None) -> int | None:
 
 
 def _fit_length(arr, frames: int | None, np):
-    """Trim or pad (by holding the last pose) the observed motion to the timeline's length."""
-    if frames is None or arr.shape[0] == frames:
+    """Pad the observed motion (by holding its last pose) to at least the timeline's length. A longer
+    observed motion is kept whole: the rollout state keeps all of it, so an extend can use the rest."""
+    if frames is None or arr.shape[0] >= frames:
         return arr
-    if arr.shape[0] > frames:
-        return arr[:frames]
     pad = np.repeat(arr[-1:], frames - arr.shape[0], axis=0)
     return np.concatenate([arr, pad], axis=0)
 

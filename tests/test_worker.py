@@ -3,7 +3,6 @@ driven by the add-on's own client (addon/worker_client.py, pure Python) with the
 from __future__ import annotations
 
 import importlib.util
-import json
 import os
 import subprocess
 import sys
