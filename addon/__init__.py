@@ -67,6 +67,32 @@ class INTERCMDM_UL_segments(UIList):
             row.label(text=f"R{item.reactor}")
 
 
+class INTERCMDM_UL_bone_map(UIList):
+    """The bone-map editor: one row per SMPL joint, its bone picked from the armature's bones."""
+    bl_idname = "INTERCMDM_UL_bone_map"
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0, flt_flag=0):
+        obj = data.bone_map_edit_object
+        arm = obj.data if obj is not None and obj.type == "ARMATURE" else None
+        ok = bool(item.bone) and arm is not None and item.bone in arm.bones
+        split = layout.split(factor=0.42)
+        split.label(text=item.joint, icon="BONE_DATA" if ok else "ERROR")
+        sub = split.row(align=True)
+        sub.alert = not ok
+        if arm is not None:
+            sub.prop_search(item, "bone", arm, "bones", text="")
+        else:
+            sub.prop(item, "bone", text="")
+
+
+def _bone_map_row(layout, props, who: str) -> None:
+    """The Bone map field of an armature, with the button that opens it in the bone-map editor."""
+    row = layout.row(align=True)
+    row.prop(props, f"{who}_map", text="Bone map", icon="BONE_DATA")
+    editing = len(props.bone_map_edit) > 0 and props.bone_map_edit_who == who
+    row.operator("intercmdm.bone_map_edit", text="", icon="GREASEPENCIL", depress=editing).who = who
+
+
 class INTERCMDM_MT_timeline_presets(Menu):
     bl_idname = "INTERCMDM_MT_timeline_presets"
     bl_label = "Example Timelines"
@@ -144,10 +170,48 @@ class INTERCMDM_PT_people(_Base, Panel):
             col = layout.column(align=True)
             col.prop(props, f"person{p}", icon="ARMATURE_DATA")
             if getattr(props, f"person{p}") is not None:
-                col.prop(props, f"person{p}_map", text="Bone map", icon="BONE_DATA")
+                _bone_map_row(col, props, f"person{p}")
         if props.person1 is not None and props.person1 == props.person2:
             layout.label(text="Choose two different armatures", icon="ERROR")
         layout.operator("intercmdm.add_mannequins", icon="OUTLINER_OB_ARMATURE")
+
+
+class INTERCMDM_PT_bone_map(_Base, Panel):
+    """The bone-map editor (shown while a bone map is being edited): fix a joint the detection missed,
+    then save the map as a preset."""
+    bl_idname = "INTERCMDM_PT_bone_map"
+    bl_label = "Bone Map Editor"
+    bl_parent_id = "INTERCMDM_PT_people"
+
+    @classmethod
+    def poll(cls, context):
+        props = getattr(context.scene, "intercmdm", None)
+        return props is not None and len(props.bone_map_edit) > 0
+
+    def draw(self, context):
+        layout = self.layout
+        props = context.scene.intercmdm
+        items = props.bone_map_edit
+        if len(items) == 0:
+            layout.label(text="Press the pencil next to a Bone map to edit it", icon="INFO")
+            return
+        obj = props.bone_map_edit_object
+        who = dict((i[0], i[1]) for i in properties.WHO_ITEMS)[props.bone_map_edit_who]
+        layout.label(text=f"{who}: {obj.name if obj is not None else '(armature deleted)'}",
+                     icon="ARMATURE_DATA" if obj is not None else "ERROR")
+        base = props.bone_map_edit_base
+        layout.label(text=f"From preset {base}" if base else "No preset matched: pick every bone", icon="PRESET")
+        layout.template_list("INTERCMDM_UL_bone_map", "", props, "bone_map_edit", props, "bone_map_edit_index",
+                             rows=8)
+        bones = obj.data.bones if obj is not None and obj.type == "ARMATURE" else None
+        bad = [e.joint for e in items if not e.bone or bones is None or e.bone not in bones]
+        if bad:
+            box = layout.box()
+            box.alert = True
+            _wrap(box, f"{len(bad)} joint(s) need a bone: {', '.join(bad)}", icon="ERROR")
+        row = layout.row(align=True)
+        row.operator("intercmdm.bone_map_save", text="Save as Preset", icon="FILE_TICK")
+        row.operator("intercmdm.bone_map_discard", text="", icon="X")
 
 
 class INTERCMDM_PT_timeline(_Base, Panel):
@@ -205,7 +269,9 @@ class INTERCMDM_PT_reaction(_Base, Panel):
         props = context.scene.intercmdm
         layout.prop(props, "observed", icon="ARMATURE_DATA")
         if props.observed is not None:
-            layout.prop(props, "observed_map", text="Bone map", icon="BONE_DATA")
+            _bone_map_row(layout, props, "observed")
+            if len(props.bone_map_edit) and props.bone_map_edit_who == "observed":
+                layout.label(text="Its bone map is open in People > Bone Map Editor", icon="INFO")
             layout.prop(props, "observed_person", expand=True)
             q = 3 - int(props.observed_person)
             tgt = getattr(props, f"person{q}")
@@ -329,8 +395,9 @@ def _on_load_post(*_args):
         pass
 
 
-ui_classes = (INTERCMDM_UL_segments, INTERCMDM_MT_timeline_presets, INTERCMDM_PT_main, INTERCMDM_PT_people,
-              INTERCMDM_PT_timeline, INTERCMDM_PT_reaction, INTERCMDM_PT_settings, INTERCMDM_PT_export)
+ui_classes = (INTERCMDM_UL_segments, INTERCMDM_UL_bone_map, INTERCMDM_MT_timeline_presets, INTERCMDM_PT_main,
+              INTERCMDM_PT_people, INTERCMDM_PT_bone_map, INTERCMDM_PT_timeline, INTERCMDM_PT_reaction,
+              INTERCMDM_PT_settings, INTERCMDM_PT_export)
 
 
 def _all_classes():

@@ -21,6 +21,9 @@ MASK_ITEMS = [
     ("independent", "Independent", "No attention between the two people"),
 ]
 PERSON_ITEMS = [("1", "Person 1", "Person 1"), ("2", "Person 2", "Person 2")]
+#: whose bone map the editor holds: the name of the armature field (its preset field is "<who>_map")
+WHO_ITEMS = [("person1", "Person 1", "Person 1's armature"), ("person2", "Person 2", "Person 2's armature"),
+             ("observed", "Observed", "The observed armature of reaction mode")]
 
 
 def _is_armature(_self, obj) -> bool:
@@ -28,7 +31,7 @@ def _is_armature(_self, obj) -> bool:
 
 
 def _bone_map_search(_self, _context, edit_text):
-    """Search callback for the bone-map fields: the shipped presets' names."""
+    """Search callback for the bone-map fields: the presets' names (the user's and the shipped ones)."""
     try:
         from . import operators
         names = operators.bone_map_presets()
@@ -58,6 +61,13 @@ class INTERCMDM_PG_segment(PropertyGroup):
     one_way: BoolProperty(name="One-way", default=False,
                           description="Reactive*: the observed person never attends to the reactor")
     frames: IntProperty(name="Frames", get=_frames_get, description="Frames this segment really lasts")
+
+
+# -- the bone-map editor -------------------------------------------------------------------------------
+class INTERCMDM_PG_bone_map_entry(PropertyGroup):
+    joint: StringProperty(name="Joint", description="SMPL-22 joint")
+    bone: StringProperty(name="Bone", default="",
+                         description="Bone of the armature that plays this joint (empty: none yet)")
 
 
 # -- the last take (saved in the .blend; what Extend continues) ---------------------------------------
@@ -137,6 +147,18 @@ class INTERCMDM_PG_scene(PropertyGroup):
 
     take: PointerProperty(type=INTERCMDM_PG_take)
 
+    # the bone-map editor (Edit bone map fills it, Save as preset writes it; empty: not editing)
+    bone_map_edit: CollectionProperty(type=INTERCMDM_PG_bone_map_entry, name="Bone map being edited",
+                                      description="One entry per SMPL-22 joint: the bone that plays it")
+    bone_map_edit_index: IntProperty(name="Active joint", default=0, min=0)
+    bone_map_edit_who: EnumProperty(name="Editing", items=WHO_ITEMS, default="person1",
+                                    description="Whose bone map is being edited")
+    bone_map_edit_object: PointerProperty(name="Armature", type=bpy.types.Object, poll=_is_armature,
+                                          description="The armature whose bones the edited map names")
+    bone_map_edit_base: StringProperty(name="Based on", default="",
+                                       description="The preset the edited map started from (empty: none "
+                                       "matched)")
+
     show_people: BoolProperty(default=True)
     show_timeline: BoolProperty(default=True)
     show_settings: BoolProperty(default=False)
@@ -187,8 +209,8 @@ class INTERCMDM_AP_preferences(AddonPreferences):
         draw_preferences(self, context)
 
 
-classes = (INTERCMDM_PG_segment, INTERCMDM_PG_take, INTERCMDM_PG_scene, INTERCMDM_PG_runtime,
-           INTERCMDM_AP_preferences)
+classes = (INTERCMDM_PG_segment, INTERCMDM_PG_bone_map_entry, INTERCMDM_PG_take, INTERCMDM_PG_scene,
+           INTERCMDM_PG_runtime, INTERCMDM_AP_preferences)
 
 
 def register_props():

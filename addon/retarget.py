@@ -270,7 +270,7 @@ def _check_joints(joints):
 def resolve_bone_map(armature_obj, bone_map=None) -> dict:
     """``{smpl_joint: bone_name}`` for ``armature_obj``.
 
-    ``bone_map``: a preset name (``presets/bone_maps/<name>.json``), a path to a bone-map JSON, a
+    ``bone_map``: a preset name (a user or shipped preset, see ``bonemap``), a path to a bone-map JSON, a
     bone-map dict (``{"joints": {...}}``), an already resolved ``{joint: bone}`` dict, or ``None`` to
     auto-detect the best preset from the bone names. Raises ``ValueError`` naming the armature and
     every joint that has no bone (an armature that is not mappable).

@@ -86,6 +86,25 @@ def enable_addon(module: str) -> None:
         raise RuntimeError(f"this Blender has no {module!r} add-on")
 
 
+#: Rigify's module: bundled with Blender ("rigify", 4.2 to 5.0), or from extensions.blender.org
+RIGIFY_MODULES = ("rigify", "bl_ext.blender_org.rigify")
+
+
+def _enable_rigify() -> None:
+    if hasattr(bpy.types, "OBJECT_OT_armature_human_metarig_add"):
+        return
+    problems = []
+    for module in RIGIFY_MODULES:
+        try:
+            enable_addon(module)
+        except RuntimeError as exc:
+            problems.append(str(exc))
+            continue
+        if hasattr(bpy.types, "OBJECT_OT_armature_human_metarig_add"):
+            return
+    raise RuntimeError("the Rigify add-on is not available (" + "; ".join(problems) + ")")
+
+
 def new_scene(fps: int = FPS):
     """Start from an empty factory scene (no cube, camera or light) at ``fps``; returns the scene."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -99,7 +118,7 @@ def new_scene(fps: int = FPS):
 
 def _rigify_person(name: str, color, location):
     """A Rigify human metarig named ``name`` with a body mesh skinned to its mapped bones."""
-    enable_addon("rigify")
+    _enable_rigify()
     view_layer = bpy.context.view_layer
     before = set(bpy.data.objects)
     bpy.ops.object.armature_human_metarig_add()
@@ -382,13 +401,17 @@ def _image_output(scene, fmt: str) -> None:
         s.compression = 90
 
 
-def render_stills(scene, frames, folder, *, prefix: str = "frame_", on_frame=None) -> list:
+def render_stills(scene, frames, folder, *, prefix: str = "frame_", antialiasing: str | None = None,
+                  on_frame=None) -> list:
     """Render each frame of ``frames`` to ``folder/<prefix>NNNN.png``; returns the paths.
+    ``antialiasing``: Workbench's ``render_aa`` for these (``None``: the scene's).
     ``on_frame(path)`` after each."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     _image_output(scene, 'PNG')
-    old = scene.frame_current
+    old, old_aa = scene.frame_current, scene.display.render_aa
+    if antialiasing is not None:
+        scene.display.render_aa = antialiasing
     paths = []
     try:
         for f in frames:
@@ -401,6 +424,7 @@ def render_stills(scene, frames, folder, *, prefix: str = "frame_", on_frame=Non
                 on_frame(path)
     finally:
         scene.frame_set(old)
+        scene.display.render_aa = old_aa
     return paths
 
 
@@ -474,8 +498,9 @@ def load_rgba(path) -> np.ndarray:
 
 
 def save_rgba(array, path) -> Path:
-    """Save float ``[H, W, 3|4]`` in [0, 1] (top row first) as an 8-bit PNG (through bpy.data.images).
-    The values are display values (written as they are, no colour transform)."""
+    """Save float ``[H, W, 3|4]`` in [0, 1] (top row first) as an 8-bit RGB PNG (through
+    bpy.data.images; alpha is dropped). The values are display values (written as they are, no
+    colour transform)."""
     a = np.asarray(array, dtype=np.float32)
     if a.ndim != 3 or a.shape[2] not in (3, 4):
         raise ValueError(f"expected an image [H, W, 3|4], got {list(a.shape)}")
@@ -485,12 +510,17 @@ def save_rgba(array, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     img = bpy.data.images.new("intercmdm_save", w, h, alpha=True)
+    scene = bpy.context.scene
+    st = scene.render.image_settings
+    keep = [(k, getattr(st, k)) for k in ("media_type", "file_format", "color_mode", "color_depth",
+                                          "compression") if hasattr(st, k)]
     try:
-        img.colorspace_settings.name = 'Non-Color'   # bytes written as given
+        img.colorspace_settings.name = 'Non-Color'   # bytes written as given, no view transform
         img.pixels.foreach_set(np.clip(a[::-1], 0.0, 1.0).ravel())
-        img.filepath_raw = str(path)
-        img.file_format = 'PNG'
-        img.save()
+        _image_output(scene, 'PNG')                  # 8-bit RGB: half the size of RGBA
+        img.save_render(str(path), scene=scene)
     finally:
         bpy.data.images.remove(img)
+        for k, v in keep:
+            setattr(st, k, v)
     return path

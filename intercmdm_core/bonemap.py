@@ -15,20 +15,71 @@ One JSON file per skeleton in ``<repo>/presets/bone_maps/<name>.json``, read by 
 present wins). The joint's position is the head of the mapped bone (the BVH joint's origin).
 Other keys are allowed and kept.
 
+Where presets are looked up (``list_bone_maps``, ``find_bone_map``, ``auto_detect`` without an
+explicit ``path``): the user preset folder first, then the shipped ``presets/bone_maps``. The user
+folder is ``$INTERCMDM_BONE_MAPS`` when that is set, else ``%APPDATA%\\intercmdm\\bone_maps`` on
+Windows, else ``$XDG_CONFIG_HOME/intercmdm/bone_maps`` (``~/.config/intercmdm/bone_maps``); it is read
+afresh on every call, so changing the variable takes effect at once. The same folder serves the
+command line and the Blender add-on, so a map saved in Blender also loads BVH files of that rig.
+A user preset with the same name as a shipped one shadows it (the user file is the one used);
+``save_bone_map`` refuses shipped names, so that only happens with files put there by hand or with
+presets shipped after the user made theirs. ``bone_map_path(name)`` says which file a name means.
+
 Pure Python on purpose (no numpy, no torch at import): the Blender add-on imports it too.
 """
 from __future__ import annotations
 
 import json
+import os
+import re
+import sys
 from pathlib import Path
 
 from .skeleton import JOINT_NAMES
 
+#: the presets shipped with the project (read-only for ``save_bone_map``)
 BONE_MAP_DIR = Path(__file__).resolve().parents[1] / "presets" / "bone_maps"
+#: environment variable naming the user preset folder
+USER_DIR_ENV = "INTERCMDM_BONE_MAPS"
+
+_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_-]{0,63}")
+_RESERVED = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(1, 10)),
+             *(f"lpt{i}" for i in range(1, 10))}        # not valid file names on Windows
 
 
-def _dir(path) -> Path:
-    return BONE_MAP_DIR if path is None else Path(path)
+class BoneMapExistsError(ValueError):
+    """``save_bone_map``: a user preset of that name exists and ``overwrite`` was not given."""
+
+
+def user_bone_map_dir() -> Path:
+    """The user preset folder (see the module docstring); it need not exist."""
+    env = os.environ.get(USER_DIR_ENV, "").strip()
+    if env:
+        return Path(env).expanduser()
+    if sys.platform == "win32" and os.environ.get("APPDATA"):
+        base = Path(os.environ["APPDATA"])
+    else:
+        base = Path(os.environ.get("XDG_CONFIG_HOME", "").strip() or Path.home() / ".config")
+    return base / "intercmdm" / "bone_maps"
+
+
+def bone_map_dirs(path=None) -> list:
+    """The folders searched for presets, first one winning: ``[path]`` when given, else the user
+    folder then the shipped ``presets/bone_maps``."""
+    if path is not None:
+        return [Path(path)]
+    return [user_bone_map_dir(), BONE_MAP_DIR]
+
+
+def _same_dir(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
+
+
+def _dirs_text(path) -> str:
+    return " and ".join(str(d) for d in bone_map_dirs(path))
 
 
 def validate_bone_map(data, source: str = "<bone map>") -> dict:
@@ -84,24 +135,97 @@ def load_bone_map(path) -> dict:
 
 
 def list_bone_maps(path=None) -> list:
-    """Names of the bone-map presets in ``path`` (default ``presets/bone_maps``), sorted."""
-    d = _dir(path)
-    return sorted(p.stem for p in d.glob("*.json")) if d.is_dir() else []
+    """Names of the bone-map presets, sorted: those in ``path`` when given, else the user presets and
+    the shipped ones together (a name in both appears once)."""
+    names = set()
+    for d in bone_map_dirs(path):
+        if d.is_dir():
+            names.update(p.stem for p in d.glob("*.json") if p.is_file())
+    return sorted(names)
+
+
+def bone_map_path(name: str, path=None):
+    """The file the preset ``name`` is read from (a user preset shadows a shipped one), or ``None``."""
+    if not isinstance(name, str) or not name or "/" in name or "\\" in name:
+        return None
+    for d in bone_map_dirs(path):
+        f = d / f"{name}.json"
+        if f.is_file():
+            return f
+    return None
+
+
+def is_shipped_bone_map(name: str) -> bool:
+    """Whether ``name`` is one of the presets shipped in ``presets/bone_maps``."""
+    return isinstance(name, str) and bool(name) and (BONE_MAP_DIR / f"{name}.json").is_file()
 
 
 def find_bone_map(name: str, path=None) -> dict:
-    """The preset ``name`` from ``path`` (default ``presets/bone_maps``), or the bone-map JSON file
-    ``name`` itself when it is a path to one. Raises ``ValueError`` listing the presets."""
+    """The preset ``name`` (from ``path`` when given, else the user presets, then the shipped ones), or
+    the bone-map JSON file ``name`` itself when it is a path to one. Raises ``ValueError`` listing the
+    presets."""
     if not isinstance(name, str) or not name:
         raise ValueError(f"name must be a bone-map name or path, got {name!r}")
     as_path = Path(name)
     if as_path.suffix == ".json" and as_path.is_file():
         return load_bone_map(as_path)
-    f = _dir(path) / f"{name}.json"
-    if not f.is_file():
-        raise ValueError(f"unknown bone map {name!r}; presets in {_dir(path)}: "
+    f = bone_map_path(name, path)
+    if f is None:
+        raise ValueError(f"unknown bone map {name!r}; presets in {_dirs_text(path)}: "
                          f"{', '.join(list_bone_maps(path)) or '(none)'}")
     return load_bone_map(f)
+
+
+def check_preset_name(name) -> str:
+    """``name`` stripped, if it can name a preset file: 1-64 ASCII letters, digits, ``_`` or ``-``, not
+    starting with ``-``. Raises ``ValueError`` saying why not."""
+    if not isinstance(name, str) or not name.strip():
+        raise ValueError("a bone-map preset needs a name")
+    name = name.strip()
+    if not _NAME_RE.fullmatch(name) or name.lower() in _RESERVED:
+        raise ValueError(f"{name!r} cannot name a bone-map preset: use 1-64 letters, digits, '_' or '-' "
+                         f"(no spaces, dots or slashes), e.g. 'my_rig'")
+    return name
+
+
+def save_bone_map(bone_map: dict, name: str, path=None, *, overwrite: bool = False) -> Path:
+    """Write ``bone_map`` as the preset ``name`` and return its file.
+
+    ``path``: the folder (default: the user preset folder, made if missing). The map is checked with
+    ``validate_bone_map`` and stored with ``"name": name``; its other keys are kept. Raises
+    ``ValueError`` for a name that is not a simple identifier (``check_preset_name``), an invalid map,
+    a shipped preset's name or folder (shipped presets are never replaced or shadowed by a save), or a
+    write that fails; and ``BoneMapExistsError`` (a ``ValueError``) when the preset exists and
+    ``overwrite`` is false.
+    """
+    name = check_preset_name(name)
+    bm = validate_bone_map(bone_map, source=f"bone map {name!r}")
+    folder = user_bone_map_dir() if path is None else Path(path).expanduser()
+    if _same_dir(folder, BONE_MAP_DIR):
+        raise ValueError(f"{folder} holds the shipped presets; save bone maps in the user folder "
+                         f"({user_bone_map_dir()}) instead")
+    if is_shipped_bone_map(name):
+        raise ValueError(f"{name!r} is a shipped bone-map preset and cannot be replaced; choose another "
+                         f"name")
+    target = folder / f"{name}.json"
+    if target.exists() and not overwrite:
+        raise BoneMapExistsError(f"a bone-map preset {name!r} already exists ({target}); choose another "
+                                 f"name or overwrite it")
+    bm["name"] = name
+    bm["joints"] = {j: (alts[0] if len(alts) == 1 else alts) for j, alts in bm["joints"].items()}
+    text = json.dumps(bm, indent=2, ensure_ascii=False) + "\n"
+    tmp = folder / f".{name}.json.tmp"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, target)
+    except OSError as e:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise ValueError(f"cannot save bone map {name!r} to {target} ({e.strerror or e})") from None
+    return target
 
 
 def _strip_ns(name: str) -> str:
@@ -138,15 +262,21 @@ def _as_map(bone_map) -> dict:
     return validate_bone_map(bone_map)
 
 
+def resolve_partial(bone_map, available_bone_names) -> dict:
+    """``{smpl_name: bone_name or None}`` for all 22 joints (``None``: no alternative is present), as
+    ``resolve`` chooses them but without failing. ``bone_map`` is a bone-map dict or a preset name."""
+    bm = _as_map(bone_map)
+    available = list(available_bone_names)
+    return {n: _match(bm["joints"][n], available)[0] for n in JOINT_NAMES}
+
+
 def resolve(bone_map, available_bone_names) -> dict:
     """``{smpl_name: bone_name}`` for all 22 joints, choosing for each joint the first alternative
     present in ``available_bone_names``. ``bone_map`` is a bone-map dict or a preset name.
     Raises ``ValueError`` naming the bone map and every joint that has no bone."""
     bm = _as_map(bone_map)
-    available = list(available_bone_names)
     out, missing = {}, []
-    for n in JOINT_NAMES:
-        bone, _ = _match(bm["joints"][n], available)
+    for n, bone in resolve_partial(bm, available_bone_names).items():
         if bone is None:
             missing.append(f"{n} ({' / '.join(bm['joints'][n])})")
         else:
@@ -171,7 +301,9 @@ def match_score(bone_map, available_bone_names) -> float:
 
 
 def auto_detect(bone_names, path=None):
-    """The preset in ``path`` (default ``presets/bone_maps``) that fits ``bone_names`` best.
+    """The preset (in ``path`` when given, else among the user and shipped presets, a user preset
+    shadowing a shipped one of the same name) that fits ``bone_names`` best; on a tie the first name
+    in sorted order.
 
     Returns ``(name, score)`` with ``score`` from ``match_score``; ``(None, 0.0)`` when no preset
     resolves any joint. A score below 1 means some joints are missing (``resolve`` will say which).

@@ -27,3 +27,12 @@ def shared_data():
     if not (SHARED_DATA / "cmu").is_dir():
         pytest.skip("../shared/data is not present (it is in CI)")
     return SHARED_DATA
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _hermetic_user_bone_maps(tmp_path_factory):
+    """A developer's own bone-map presets (~/.config/intercmdm/bone_maps) must not change results."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("INTERCMDM_BONE_MAPS", str(tmp_path_factory.mktemp("user_bone_maps")))
+    yield
+    mp.undo()

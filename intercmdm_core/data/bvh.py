@@ -299,10 +299,11 @@ def load_bvh_joints(path, bone_map=None, target_fps: float = FPS, *, units_to_m:
                     drop_first_frame: bool | None = None, bone_map_dir=None):
     """Load a humanoid BVH onto the 22 SMPL-style joints.
 
-    ``path``: the BVH file. ``bone_map``: ``None`` (auto-detect among ``presets/bone_maps``), a preset
-    name, a path to a bone-map JSON, or a bone-map dict (``bonemap.py``). ``units_to_m`` and
-    ``drop_first_frame`` override the bone map's ``"units_to_m"`` (default 0.01, cm) and
-    ``"drop_first_frame"`` (default false: drop a T-pose frame a converter added).
+    ``path``: the BVH file. ``bone_map``: ``None`` (auto-detect among the user's and the shipped
+    bone-map presets, see ``bonemap.py``; only ``bone_map_dir`` when given), a preset name, a path
+    to a bone-map JSON, or a bone-map dict. ``units_to_m`` and ``drop_first_frame`` override the
+    bone map's ``"units_to_m"`` (default 0.01, cm) and ``"drop_first_frame"`` (default false: drop a
+    T-pose frame a converter added).
 
     Returns ``(joints, info)``: joints float64 ``[T, 22, 3]`` in metres, y-up, in the file's world
     frame (not canonicalised), resampled to ``target_fps`` by linear interpolation; ``info`` holds
@@ -316,7 +317,7 @@ def load_bvh_joints(path, bone_map=None, target_fps: float = FPS, *, units_to_m:
     if bone_map is None:
         name, score = _bonemap.auto_detect(bvh.names, path=bone_map_dir)
         if name is None:
-            raise ValueError(f"{path}: no bone map in presets/bone_maps matches this skeleton "
+            raise ValueError(f"{path}: no bone-map preset (user or shipped) matches this skeleton "
                              f"(root {bvh.names[0]!r}); pass bone_map=")
         bmap = _bonemap.find_bone_map(name, path=bone_map_dir)
     elif isinstance(bone_map, dict):
