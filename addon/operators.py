@@ -33,7 +33,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from bpy.types import Operator
 
-from . import deps, timeline_io
+from . import deps, export, timeline_io
 from .worker_client import EXT_ROOT, WorkerClient, WorkerError
 
 TINY_CHECKPOINT = "builtin:tiny"
@@ -1465,9 +1465,6 @@ class INTERCMDM_OT_export_bvh(Operator):
         if not self.filepath:
             self.report({"ERROR"}, "No file name was given")
             return {"CANCELLED"}
-        if not hasattr(bpy.types, "EXPORT_ANIM_OT_bvh"):
-            import addon_utils
-            addon_utils.enable("io_anim_bvh", default_set=True)
         scene = context.scene
         take = scene.intercmdm.take
         if take.valid and take.frames:
@@ -1476,22 +1473,11 @@ class INTERCMDM_OT_export_bvh(Operator):
             start, end = scene.frame_start, scene.frame_end
         start = self.frame_start if self.frame_start >= 0 else start
         end = self.frame_end if self.frame_end >= 0 else end
-        path = bpy.path.ensure_ext(bpy.path.abspath(self.filepath), ".bvh")
-        view_layer = context.view_layer
-        old_active = view_layer.objects.active
-        old_mode = obj.mode
         try:
-            view_layer.objects.active = obj
-            with context.temp_override(object=obj, active_object=obj, selected_objects=[obj]):
-                bpy.ops.export_anim.bvh(filepath=path, frame_start=start, frame_end=end,
-                                        root_transform_only=False, check_existing=False)
-        except (RuntimeError, TypeError) as exc:
+            path = export.export_bvh(obj, self.filepath, frame_start=start, frame_end=end)
+        except (ValueError, RuntimeError) as exc:
             self.report({"ERROR"}, f"BVH export failed: {exc}")
             return {"CANCELLED"}
-        finally:
-            view_layer.objects.active = old_active
-            if obj.mode != old_mode:
-                pass
         if not obj.matrix_world.is_identity:
             self.report({"WARNING"}, f"Exported {obj.name!r} frames {start}-{end} to {path}; note that Blender's "
                         f"BVH exporter writes armature space: the object's own location/rotation is not in the file")
