@@ -127,6 +127,7 @@ class TrainConfig:
     vae_clip_frames: int = 64
     vae_clip_stride: int = 10
     grad_clip: float = 1.0
+    lr_milestones: tuple = (0.5, 0.75)   # lr x0.1 at these fractions of the run ("twice", the paper)
 
 
 _SECTIONS = {"vae": VAEConfig, "dit": DiTConfig, "text": TextConfig, "sampler": SamplerConfig,

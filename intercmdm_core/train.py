@@ -260,7 +260,8 @@ class RunLog:
 
 def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps: int, device: str = "cpu",
               seed: int = 0, resume: bool = False, ckpt_every: int = 500, log_every: int = 10,
-              progress: bool = True, mirror: bool = True, stop_after: int | None = None) -> dict:
+              progress: bool = True, mirror: bool = True, stop_after: int | None = None,
+              init: str | None = None) -> dict:
     """Train the VAE on per-person feature sequences; returns the final losses. Writes <out>/final."""
     from tqdm import tqdm
     tc = cfg.train
@@ -271,6 +272,9 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
     vae = TemporalVAE(cfg.vae)
     vae.set_normalizer(FeatureNormalizer.fit(seqs))
     x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)
+    if init:   # start from another VAE checkpoint's weights (fine-tuning); the optimizer starts fresh
+        _, itensors, _, ifolder = load_checkpoint(init)
+        load_module_state(vae, itensors, "vae", ifolder)
     vae = vae.to(device)
     model = dd.wrap(vae)
     opt = torch.optim.AdamW(vae.parameters(), lr=tc.vae_lr)
@@ -291,7 +295,7 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
         x = vae.normalizer.normalize(x_all[idx].to(device))
         mask = m_all[idx].to(device)
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, steps, tc.vae_lr)
+            g["lr"] = lr_at(step, steps, tc.vae_lr, tc.lr_milestones)
         recon, mu, logvar = model(x)
         terms = vae.loss_terms(x, recon, mu, logvar, mask=mask)
         loss = terms["loss"] if isinstance(terms, dict) else terms
@@ -423,7 +427,7 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         z0 = lat[idx].to(device)
         ci = cap_index[idx]
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, steps, tc.lr, warmup=min(200, steps // 10))
+            g["lr"] = lr_at(step, steps, tc.lr, tc.lr_milestones, warmup=min(200, steps // 10))
         total, count = blockwise_fm_loss(model if not dd.enabled else _DDPProxy(model, dit), z0,
                                          tok[ci].to(device), tmk[ci].to(device), gen, tc,
                                          cond_dropout=cfg.dit.cond_dropout, token_mask=tmask[idx].to(device),
@@ -495,6 +499,7 @@ def _steps_from_epochs(n_items: int, batch: int, epochs: int) -> int:
 def cmd_train_vae(argv):
     p = argparse.ArgumentParser(prog="intercmdm train-vae")
     _common(p)
+    p.add_argument("--init", default=None, help="start from this VAE checkpoint's weights")
     a = p.parse_args(argv)
     cfg = load_config(a.preset, a.config, a.set)
     holdout = {h for h in a.holdout.split(",") if h}
@@ -505,7 +510,7 @@ def cmd_train_vae(argv):
     n_windows = len(vae_windows(seqs, cfg.train.vae_clip_frames, cfg.train.vae_clip_stride)[0])
     steps = a.steps or _steps_from_epochs(n_windows, cfg.train.vae_batch_size, cfg.train.vae_epochs)
     last = train_vae(cfg, seqs, Path(a.out), steps=steps, device=resolve_device(a.device), seed=a.seed,
-                     resume=a.resume, ckpt_every=a.ckpt_every, log_every=a.log_every)
+                     resume=a.resume, ckpt_every=a.ckpt_every, log_every=a.log_every, init=a.init)
     print(json.dumps({"final": str(Path(a.out) / "final"), "steps": steps, **last}))
     return 0
 
