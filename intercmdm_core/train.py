@@ -255,6 +255,20 @@ class RunLog:
                 f.write(json.dumps(row) + "\n")
 
 
+def start_run(module: torch.nn.Module, prefix: str, lr: float, out: Path, dd: Dist, *, seed: int, resume: bool):
+    """Optimizer, the run's generator, the first step and the log; with `resume`, everything restored
+    from `<out>/last` (weights of `prefix`, optimizer, RNG, step)."""
+    opt = torch.optim.AdamW(module.parameters(), lr=lr)
+    gen = torch.Generator().manual_seed(seed)
+    step = 0
+    log = RunLog(out, dd.main, resume)
+    if resume:
+        _, tensors, _, folder = load_checkpoint(out / "last")
+        load_module_state(module, tensors, prefix, folder)
+        step = load_trainer(folder, opt, gen)["step"]
+    return opt, gen, step, log
+
+
 # ----------------------------------------------------------------------------- VAE
 
 
@@ -277,14 +291,7 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
         load_module_state(vae, itensors, "vae", ifolder)
     vae = vae.to(device)
     model = dd.wrap(vae)
-    opt = torch.optim.AdamW(vae.parameters(), lr=tc.vae_lr)
-    gen = torch.Generator().manual_seed(seed)
-    step = 0
-    log = RunLog(out, dd.main, resume)
-    if resume:
-        _, tensors, _, folder = load_checkpoint(out / "last")
-        load_module_state(vae, tensors, "vae", folder)
-        step = load_trainer(folder, opt, gen)["step"]
+    opt, gen, step, log = start_run(vae, "vae", tc.vae_lr, out, dd, seed=seed, resume=resume)
     batch = min(tc.vae_batch_size, len(x_all))
     batch -= batch % dd.world
     sl = dd.local_slice(batch)
@@ -405,14 +412,7 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         independent_fraction = len(groups["independent"]) / max(1, len(kinds))
     dit = DSCausalDiT(cfg.dit).to(device)
     model = dd.wrap(dit)
-    opt = torch.optim.AdamW(dit.parameters(), lr=tc.lr)
-    gen = torch.Generator().manual_seed(seed)
-    step = 0
-    log = RunLog(out, dd.main, resume)
-    if resume:
-        _, tensors, _, folder = load_checkpoint(out / "last")
-        load_module_state(dit, tensors, "dit", folder)
-        step = load_trainer(folder, opt, gen)["step"]
+    opt, gen, step, log = start_run(dit, "dit", tc.lr, out, dd, seed=seed, resume=resume)
     batch = tc.batch_size - tc.batch_size % dd.world
     sl = dd.local_slice(batch)
     bar = tqdm(total=steps, initial=step, desc="train-dit", disable=not (progress and dd.main), dynamic_ncols=True)

@@ -186,6 +186,17 @@ class PairDataset(Dataset):
 
     name = "pairs"
 
+
+    def _captions(self, ident: str, txt: Path):
+        """The captions of `ident` from `txt`, or None after rejecting it (missing or empty file)."""
+        if not txt.is_file():
+            self._reject(ident, f"missing caption file {txt}")
+            return None
+        caps = read_captions(txt)
+        if not caps:
+            self._reject(ident, f"caption file {txt} is empty")
+            return None
+        return caps
     def __init__(self, seq_frames: int, crop: str = "start", caption: str = "first", pad: str = "edge",
                  min_frames: int = 16, cache: bool = False):
         if seq_frames < 1:
@@ -443,12 +454,8 @@ class InterHumanDataset(PairDataset):
         if min(frames) < self.min_frames:
             self._reject(ident, f"{min(frames)} frames, fewer than min_frames={self.min_frames}")
             return None
-        if not txt.is_file():
-            self._reject(ident, f"missing caption file {txt}")
-            return None
-        caps = read_captions(txt)
-        if not caps:
-            self._reject(ident, f"caption file {txt} is empty")
+        caps = self._captions(ident, txt)
+        if caps is None:
             return None
         return PairRecord(ident, (p1, p2), caps, frames=min(frames))
 

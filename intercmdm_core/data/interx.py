@@ -38,7 +38,7 @@ import numpy as np
 
 from .. import rotations as rot
 from ..skeleton import NUM_JOINTS
-from .interhuman import PairDataset, PairRecord, read_captions, read_split
+from .interhuman import PairDataset, PairRecord, read_split
 
 __all__ = ["InterXDataset", "load_interx_person", "smplx_joints", "axis_angle_to_rot6d",
            "RAW_FPS", "SMPLX_INSTRUCTIONS"]
@@ -287,12 +287,8 @@ class InterXDataset(PairDataset):
         if min(frames) < self.min_frames:
             self._reject(ident, f"{min(frames)} frames at 30 fps, fewer than min_frames={self.min_frames}")
             return None
-        if not txt.is_file():
-            self._reject(ident, f"missing caption file {txt}")
-            return None
-        caps = read_captions(txt)
-        if not caps:
-            self._reject(ident, f"caption file {txt} is empty")
+        caps = self._captions(ident, txt)
+        if caps is None:
             return None
         return PairRecord(ident, paths, caps, frames=min(frames), extra={"needs_smplx": needs})
 
