@@ -90,7 +90,10 @@ def enable_addon(module: str) -> None:
 RIGIFY_MODULES = ("rigify", "bl_ext.blender_org.rigify")
 
 
-def _enable_rigify() -> None:
+def ensure_rigify() -> None:
+    """Make the Rigify metarig operator available (Rigify may already be registered by an earlier
+    enable in this process even when addon_utils says it is off: checking the operator avoids a
+    second registration)."""
     if hasattr(bpy.types, "OBJECT_OT_armature_human_metarig_add"):
         return
     problems = []
@@ -118,7 +121,7 @@ def new_scene(fps: int = FPS):
 
 def _rigify_person(name: str, color, location):
     """A Rigify human metarig named ``name`` with a body mesh skinned to its mapped bones."""
-    _enable_rigify()
+    ensure_rigify()
     view_layer = bpy.context.view_layer
     before = set(bpy.data.objects)
     bpy.ops.object.armature_human_metarig_add()

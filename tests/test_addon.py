@@ -672,7 +672,8 @@ def test_generate_and_extend_on_mannequins(scene, ext, tmp_path):
 
 
 def test_generate_on_rigify_metarigs(scene, ext):
-    addon_utils.enable("rigify", default_set=False)
+    from addon.scene import ensure_rigify
+    ensure_rigify()
     rigs = []
     for x in (-0.7, 0.7):
         bpy.ops.object.armature_human_metarig_add()

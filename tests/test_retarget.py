@@ -48,9 +48,8 @@ def _fresh():
 
 
 def _metarig():
-    import addon_utils
-    if not addon_utils.check("rigify")[1]:
-        bpy.ops.preferences.addon_enable(module="rigify")
+    from addon.scene import ensure_rigify
+    ensure_rigify()
     bpy.ops.object.armature_human_metarig_add()
     return bpy.context.object
 
