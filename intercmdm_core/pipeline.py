@@ -117,6 +117,14 @@ class InterCMDMPipeline:
         tensors = {**prefixed(self.vae, "vae"), **prefixed(self.dit, "dit")}
         return save_checkpoint(path, self.config, tensors, {"latent_scale": self.latent_scale, **(extra or {})})
 
+    def engine(self):
+        """The KV-cached streaming engine for this pipeline's DiT (built once, fp32, the caller's
+        torch thread count)."""
+        if getattr(self, "_engine", None) is None:
+            from .engine import StreamEngine
+            self._engine = StreamEngine(self.dit, threads=torch.get_num_threads())
+        return self._engine
+
     @property
     def block_frames(self) -> int:
         return self.config.block_frames
@@ -147,13 +155,18 @@ class InterCMDMPipeline:
                  seed: int = 0, mask: str | None = None, delta: int | None = None, reactor: int | None = None,
                  observed: np.ndarray | None = None, observed_person: int = 1,
                  state: RolloutState | None = None, on_block: Callable | None = None,
-                 on_progress: Callable | None = None, should_cancel: Callable | None = None) -> Motion:
+                 on_progress: Callable | None = None, should_cancel: Callable | None = None,
+                 engine: Callable | None = None, cached: bool = True) -> Motion:
         """Generate (or, with `state`, extend) a take. See the module docstring of `rollout.py` for the
         semantics; `observed` [T, 22, 3] world joints selects reaction mode (the other person is the
         reactor). on_block(start_frame, joints [2, 12, 22, 3]) streams every clean block.
+        engine: a denoiser factory; by default (`cached=True`) the KV-cached `engine.StreamEngine`
+        (fp32, equal to the reference to ~1e-7), `cached=False` runs the uncached reference sampler.
         Raises GenerationCancelled (with the blocks done so far delivered) and ValueError for bad input.
         """
         sc = self.config.sampler
+        if engine is None and cached:
+            engine = self.engine()
         steps = sc.steps if steps is None else int(steps)
         cfg_scale = sc.cfg_scale if cfg_scale is None else float(cfg_scale)
         if steps < 1 or steps > 1000:
@@ -203,7 +216,7 @@ class InterCMDMPipeline:
             st = rollout(self.dit, self.encode_text, timeline, steps=steps, stagger=sc.stagger,
                          cfg_scale=cfg_scale, window_blocks=sc.window_blocks, seed=seed, shift=sc.shift,
                          mask=mask, delta=delta, reactor=reactor, state=state, observed=obs_latents,
-                         observed_person=observed_person, model_id=self.model_id,
+                         observed_person=observed_person, model_id=self.model_id, denoiser_factory=engine,
                          on_block=block_cb, on_step=on_progress, should_cancel=should_cancel)
         finally:
             if st is not None:

@@ -116,6 +116,10 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
     if reaction and total_obs_blocks < s0 + n:
         raise ValueError(f"observed: covers {total_obs_blocks} blocks, the timeline needs {s0 + n}")
     ts = flow_schedule(steps, shift)
+    # a cached denoiser (engine.py) is told the segment's mask and, with every call, the blocks in flight
+    begin = getattr(denoiser, "begin_segment", None)
+    if begin is not None:
+        begin(spec)
     x = [block_noise(seed, s0 + j, (2, bs, latent_dim), dev) for j in range(n)]
     if reaction:
         for j in range(n):
@@ -160,7 +164,10 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
         mask = build_mask(spec.kind, nv, bs, delta=spec.delta, reactor=spec.reactor,
                           one_way=spec.one_way, device=dev)
         positions = torch.arange(lo * bs, (hi + 1) * bs, device=dev)
-        v = denoiser(z, k, mask, positions)[0]
+        if begin is not None:
+            v = denoiser(z, k, mask, positions, in_flight=[s0 + j for j in active])[0]
+        else:
+            v = denoiser(z, k, mask, positions)[0]
         for j in active:
             b = s0 + j
             vb = v[:, (b - lo) * bs:(b - lo + 1) * bs]

@@ -1,0 +1,276 @@
+"""The cached streaming engine (engine.py): equal to the uncached sampler for every mask, finality
+rules that matter, bounded cache memory, streaming, options. No test asserts a time."""
+import json
+
+import pytest
+import torch
+
+from intercmdm_core.config import DiTConfig, InterCMDMConfig
+from intercmdm_core.dit import DSCausalDiT
+from intercmdm_core.engine import StreamEngine, physical_cores
+from intercmdm_core.masks import build_mask
+from intercmdm_core.rollout import RolloutState, rollout
+from intercmdm_core.sampler import Denoiser, SegmentSpec, sample_segment, uncond_text
+from intercmdm_core.timeline import parse_timeline
+
+TOL = 1e-4          # relative, fp32
+
+
+@pytest.fixture(scope="module")
+def model():
+    """Three layers, so that finality through several hops is exercised; random weights everywhere
+    (the default init closes the gates and zeroes the head, which would hide every difference)."""
+    torch.manual_seed(0)
+    m = DSCausalDiT(DiTConfig(latent_dim=8, hidden=32, layers=3, heads=2, text_dim=16, freq_dim=32)).eval()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.normal_(0, 0.2)
+    return m
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
+def encode(caption):
+    g = torch.Generator().manual_seed(sum(map(ord, caption)))
+    return torch.randn(1, 5, 16, generator=g), torch.ones(1, 5, dtype=torch.bool)
+
+
+KW = dict(steps=4, stagger=2, cfg_scale=2.0, window_blocks=4, seed=5)
+
+
+def rel(a, b):
+    return float((a - b).abs().max().detach() / b.abs().max().detach().clamp_min(1e-12))
+
+
+def both(model, segs, engine_kw=None, **kw):
+    """(reference latents, engine latents, engine) for a timeline."""
+    tl = parse_timeline({"segments": segs})
+    args = dict(KW, **kw)
+    ref = rollout(model, encode, tl, **args).latents
+    eng = StreamEngine(model, threads=1, **(engine_kw or {}))
+    out = rollout(model, encode, tl, denoiser_factory=eng, **args).latents
+    return ref, out, eng
+
+
+MASKS = [dict(mask="simultaneous"), dict(mask="independent"),
+         dict(mask="leader_follower", delta=1), dict(mask="leader_follower", delta=4),
+         dict(mask="leader_follower", delta=8),
+         dict(mask="reactive", reactor=2), dict(mask="reactive", reactor=1),
+         dict(mask="reactive", reactor=2, one_way=True), dict(mask="reactive", reactor=1, one_way=True)]
+
+
+@pytest.mark.parametrize("m", MASKS, ids=lambda m: "-".join(str(v) for v in m.values()))
+@pytest.mark.parametrize("stagger", [1, 2])
+def test_equal_to_uncached_for_every_mask(model, m, stagger):
+    # two segments of 5 and 3 blocks with a 4-block window: context, a sliding window, a text switch
+    segs = [dict(m, text="first part", seconds=2.0), dict(m, text="second part", seconds=1.2)]
+    ref, out, eng = both(model, segs, stagger=stagger)
+    assert rel(out, ref) < TOL
+    assert eng.stats["calls"] > 0
+
+
+def test_per_segment_mask_changes(model):
+    segs = [{"text": "walk together", "seconds": 1.2},
+            {"text": "follow", "seconds": 2.0, "mask": "leader_follower", "delta": 4},
+            {"text": "react", "seconds": 0.8, "mask": "reactive", "reactor": 1},
+            {"text": "react quietly", "seconds": 0.8, "mask": "reactive", "reactor": 2, "one_way": True},
+            {"text": "alone", "seconds": 1.6, "mask": "independent"},
+            {"text": "together again", "seconds": 0.8}]
+    ref, out, eng = both(model, segs)
+    assert rel(out, ref) < TOL
+    ref, out, _ = both(model, segs, window_blocks=25, stagger=1)
+    assert rel(out, ref) < TOL
+
+
+@pytest.mark.parametrize("observed_person,one_way", [(1, False), (2, False), (1, True), (2, True)])
+def test_equal_in_reaction_mode(model, observed_person, one_way):
+    observed = torch.randn(24 * 3, 8, generator=torch.Generator().manual_seed(3))
+    r = 3 - observed_person
+    segs = [{"text": "react", "seconds": 1.6, "mask": "reactive", "reactor": r, "one_way": one_way},
+            {"text": "react more", "seconds": 1.2, "mask": "reactive", "reactor": r, "one_way": one_way}]
+    ref, out, _ = both(model, segs, observed=observed, observed_person=observed_person)
+    assert rel(out, ref) < TOL
+    assert torch.equal(out[observed_person - 1], observed[:out.shape[1]])
+    # near the end of the observed take the view stops reaching ahead: exercise that too
+    short = observed[:7 * 3]
+    ref, out, _ = both(model, segs[:1] + [dict(segs[1], seconds=0.8)], observed=short,
+                       observed_person=observed_person, window_blocks=6)
+    assert rel(out, ref) < TOL
+
+
+def test_without_cfg_and_other_schedules(model):
+    segs = [{"text": "a", "seconds": 1.6}, {"text": "b", "seconds": 0.8, "mask": "leader_follower", "delta": 3}]
+    ref, out, _ = both(model, segs, cfg_scale=1.0)
+    assert rel(out, ref) < TOL
+    ref, out, _ = both(model, segs, steps=1, stagger=1)
+    assert rel(out, ref) < TOL
+    ref, out, _ = both(model, segs, steps=2, stagger=3, shift=3.0)     # idle iterations, shifted levels
+    assert rel(out, ref) < TOL
+
+
+def test_stop_and_continue_equals_one_run(model):
+    segs = [{"text": "a", "seconds": 1.2}, {"text": "b", "seconds": 2.0, "mask": "leader_follower", "delta": 4},
+            {"text": "c", "seconds": 1.2}]
+    eng = StreamEngine(model, threads=1)
+    whole = rollout(model, encode, parse_timeline({"segments": segs}), denoiser_factory=eng, **KW)
+    first = rollout(model, encode, parse_timeline({"segments": segs[:1]}), denoiser_factory=eng, **KW)
+    rest = rollout(model, encode, parse_timeline({"segments": segs[1:]}), denoiser_factory=eng,
+                   state=RolloutState.from_bytes(first.to_bytes()), **KW)
+    assert torch.equal(rest.latents, whole.latents)
+
+
+# ------------------------------------------------------------------ finality: the handling matters
+
+def test_the_cache_is_used_where_states_are_final(model):
+    segs = [{"text": "a", "seconds": 2.4, "mask": "simultaneous"}]
+    _, _, eng = both(model, segs, window_blocks=25)
+    st = eng.stats
+    # each of the 6 blocks is computed `steps` times in flight and, but for the last one, once more
+    # when it turns clean; from then on it comes from the cache
+    assert st["computed_tokens"] == (6 * 4 + 5) * 2 * 3
+    assert st["cached_tokens"] > 0
+
+
+def test_default_reactive_is_recomputed_not_frozen(model):
+    """Under the default reactive mask the observed person's states move with the reactor (SPEC 1):
+    an engine that froze clean blocks would be wrong; the exact engine recomputes them and is right."""
+    segs = [{"text": "react", "seconds": 2.4, "mask": "reactive", "reactor": 2},
+            {"text": "react on", "seconds": 1.2, "mask": "reactive", "reactor": 2}]
+    ref, exact, eng = both(model, segs, window_blocks=25)
+    _, frozen, _ = both(model, segs, engine_kw={"finality": "clean"}, window_blocks=25)
+    assert rel(exact, ref) < TOL
+    assert rel(frozen, ref) > 10 * TOL
+    assert eng.stats["cached_tokens"] == 0           # nothing above layer 0 is ever final here
+    # reaction mode: the observed person is held clean, yet its states must not be frozen either
+    observed = torch.randn(12 * 3, 8, generator=torch.Generator().manual_seed(1))
+    ref, exact, _ = both(model, segs, observed=observed, observed_person=1)
+    _, frozen, _ = both(model, segs, engine_kw={"finality": "clean"}, observed=observed, observed_person=1)
+    assert rel(exact, ref) < TOL
+    assert rel(frozen, ref) > 10 * TOL
+
+
+def test_leader_follower_waits_for_the_leaders_future(model):
+    segs = [{"text": "follow", "seconds": 2.8, "mask": "leader_follower", "delta": 5}]
+    ref, exact, _ = both(model, segs, window_blocks=25)
+    _, frozen, _ = both(model, segs, engine_kw={"finality": "clean"}, window_blocks=25)
+    assert rel(exact, ref) < TOL
+    assert rel(frozen, ref) > 10 * TOL
+    # the follower (person 2) is what freezing breaks; the leader is block-causal and unaffected
+    assert rel(frozen[0], ref[0]) < TOL
+
+
+@pytest.mark.parametrize("mask", ["simultaneous", "independent"])
+def test_freezing_is_right_for_block_causal_masks(model, mask):
+    segs = [{"text": "a", "seconds": 2.4, "mask": mask}]
+    ref, _, _ = both(model, segs, window_blocks=25)
+    _, frozen, _ = both(model, segs, engine_kw={"finality": "clean"}, window_blocks=25)
+    assert rel(frozen, ref) < TOL
+
+
+def test_reactive_in_reaction_mode_caches_only_under_one_way(model):
+    """With the observed person given, Reactive* (one-way) is causal for the reactor: its clean blocks
+    and the observed person's are final (while the view stays put) and come from the cache; under the
+    default reactive mask they depend on the reactor's blocks in flight and never do."""
+    observed = torch.randn(16 * 3, 8, generator=torch.Generator().manual_seed(4))
+    seg = {"text": "react", "seconds": 2.4, "mask": "reactive", "reactor": 2}
+    ref, out, eng = both(model, [dict(seg, one_way=True)], observed=observed, observed_person=1, window_blocks=25)
+    assert rel(out, ref) < TOL and eng.stats["cached_tokens"] > 0
+    ref, out, eng = both(model, [seg], observed=observed, observed_person=1, window_blocks=25)
+    assert rel(out, ref) < TOL and eng.stats["cached_tokens"] == 0
+
+
+def test_without_the_sampler_hook_it_is_still_exact(model):
+    """A denoiser called without begin_segment / in_flight falls back to conservative reuse."""
+    class Plain:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __call__(self, z, k, mask, positions):
+            return self.inner(z, k, mask, positions)
+
+    text, tm = encode("x")
+    cond, unc = (text, tm), uncond_text(text, tm)
+    ctx = torch.randn(2, 4 * 3, 8, generator=torch.Generator().manual_seed(2))
+    eng = StreamEngine(model, threads=1)
+    kw = dict(block_size=3, latent_dim=8, steps=4, stagger=2, window_blocks=6, seed=1)
+    for spec in (SegmentSpec(4, 5, "leader_follower", 4), SegmentSpec(4, 5, "reactive", None, 1),
+                 SegmentSpec(4, 5, "simultaneous")):
+        ref = sample_segment(Denoiser(model, cond, unc, 2.0), ctx, spec, **kw)
+        out = sample_segment(Plain(eng(cond, unc, 2.0)), ctx, spec, **kw)
+        assert rel(out, ref) < TOL
+
+
+def test_changed_clean_input_clears_the_cache(model):
+    text, tm = encode("x")
+    den = StreamEngine(model, threads=1)((text, tm), uncond_text(text, tm), 2.0)
+    ref = Denoiser(model, (text, tm), uncond_text(text, tm), 2.0)
+    den.begin_segment(SegmentSpec(0, 3))
+    z = torch.randn(1, 2, 9, 8)
+    k = torch.tensor([[[0.0, 0.0, 0.5], [0.0, 0.0, 0.5]]])
+    mask, pos = build_mask("simultaneous", 3, 3), torch.arange(9)
+    den(z, k, mask, pos, in_flight=[2])
+    z2 = z.clone()
+    z2[0, :, 0] += 1.0                                   # a "clean" block changed: must not be reused
+    v = den(z2, k, mask, pos, in_flight=[2])
+    assert rel(v[:, :, 6:], ref(z2, k, mask, pos)[:, :, 6:]) < TOL
+
+
+# ------------------------------------------------------------------ memory, streaming, options
+
+def test_cache_memory_does_not_grow_with_the_timeline(model):
+    def peak(n_segments):
+        segs = [{"text": f"part {i}", "seconds": 0.8} for i in range(n_segments)]
+        eng = StreamEngine(model, threads=1)
+        rollout(model, encode, parse_timeline({"segments": segs}), denoiser_factory=eng,
+                **dict(KW, window_blocks=3))
+        return eng.stats["cache_tokens_peak"], eng.stats["cache_bytes_peak"]
+    short, long = peak(4), peak(16)
+    assert long == short
+    in_flight = 4 // 2 + 1                               # steps / stagger, rounded up
+    assert long[0] <= 2 * 3 * (3 + in_flight)            # 2 people x B x (window + in flight)
+
+
+def test_pipeline_engine_streams_the_same_blocks():
+    from intercmdm_core.pipeline import InterCMDMPipeline
+    pipe = InterCMDMPipeline.from_config(InterCMDMConfig.preset("tiny"), seed=0)
+    with torch.no_grad():
+        for p in pipe.dit.parameters():
+            p.normal_(0, 0.1)
+    tl = parse_timeline({"segments": [{"text": "walk", "seconds": 1.2},
+                                      {"text": "follow", "seconds": 0.8, "mask": "leader_follower", "delta": 4}]})
+    ref = pipe.generate(tl, seed=3)
+    got = []
+    out = pipe.generate(tl, seed=3, engine=StreamEngine(pipe.dit, threads=1),
+                        on_block=lambda f, j: got.append((f, j.shape)))
+    assert [f for f, _ in got] == list(range(0, out.num_frames, 12))
+    assert all(s == (2, 12, 22, 3) for _, s in got)
+    assert torch.allclose(torch.as_tensor(out.joints), torch.as_tensor(ref.joints), atol=1e-4, rtol=1e-4)
+
+
+def test_bf16_is_close_and_threads_are_configurable(model):
+    segs = [{"text": "a", "seconds": 1.6}]
+    ref, out, eng = both(model, segs, engine_kw={"bf16": True})
+    assert eng.bf16 and rel(out, ref) < 0.1           # reduced precision: close, not equal
+    assert torch.get_num_threads() == 1
+    StreamEngine(model, threads=2)
+    assert torch.get_num_threads() == 2
+    assert physical_cores() >= 1
+    with pytest.raises(ValueError, match="finality"):
+        StreamEngine(model, finality="maybe")
+
+
+def test_bench_cli_smoke(capsys, tmp_path):
+    from intercmdm_core.cli import main
+    out = tmp_path / "b.json"
+    assert main(["bench", "--preset", "tiny", "--quick", "--json", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["machine"]["torch_threads"] >= 1
+    run = data["configs"][0]
+    for key in ("first_block_s", "steady_fps", "total_s", "cached_vs_naive", "scaling", "gflops"):
+        assert key in run, key
