@@ -242,7 +242,8 @@ class InterCMDMPipeline:
         need = sum(timeline.block_counts(bf)) * bf
         if obs.shape[0] - 1 < need - bf:
             raise ValueError(f"observed: the given motion has {obs.shape[0]} frames "
-                             f"({obs.shape[0] / FPS:.1f} s) but the timeline needs {need} ({need / FPS:.1f} s)")
+                             f"({obs.shape[0] / FPS:.1f} s) but the timeline needs {need} ({need / FPS:.1f} s); "
+                             f"shorten the timeline or give a longer observed motion")
         canon, transform = feat.canonicalize_single(obs)
         f = feat.encode(canon)
         blocks = -(-f.shape[0] // bf)
