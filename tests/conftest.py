@@ -1,3 +1,4 @@
+import contextlib
 import os
 from pathlib import Path
 
@@ -36,3 +37,42 @@ def _hermetic_user_bone_maps(tmp_path_factory):
     mp.setenv("INTERCMDM_BONE_MAPS", str(tmp_path_factory.mktemp("user_bone_maps")))
     yield
     mp.undo()
+
+
+@contextlib.contextmanager
+def installed_extension(tmp_path_factory, repo_name: str):
+    """Build the extension zip with Blender's own tool, install it into a fresh local repository and
+    enable it, as a user would; yields the add-on module, then disables it and removes the repository."""
+    import subprocess
+    import sys
+
+    bpy = pytest.importorskip("bpy")
+    import addon_utils
+    blender_ext = Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
+    out = tmp_path_factory.mktemp("build")
+    subprocess.run([sys.executable, str(blender_ext), "build", "--source-dir", str(REPO), "--output-dir",
+                    str(out)], check=True, capture_output=True, timeout=300)
+    zips = list(out.glob("intercmdm-*.zip"))
+    assert len(zips) == 1
+    repo_dir = str(tmp_path_factory.mktemp("repo"))
+    bpy.ops.preferences.extension_repo_add(name=repo_name, type="LOCAL", use_custom_directory=True,
+                                           custom_directory=repo_dir)
+    repo = next(r for r in bpy.context.preferences.extensions.repos if r.directory == repo_dir)
+    module = repo.module
+    bpy.ops.extensions.package_install_files(filepath=str(zips[0]), repo=module, enable_on_install=True)
+    name = f"bl_ext.{module}.intercmdm"
+    assert name in bpy.context.preferences.addons, list(bpy.context.preferences.addons.keys())
+    try:
+        yield sys.modules[name]
+    finally:
+        addon_utils.disable(name)
+        for i, r in enumerate(bpy.context.preferences.extensions.repos):
+            if r.module == module:
+                bpy.ops.preferences.extension_repo_remove(index=i, remove_files=True)
+                break
+
+
+@pytest.fixture(scope="session")
+def install_extension():
+    """`installed_extension` for the test modules (conftest is not importable by name here)."""
+    return installed_extension

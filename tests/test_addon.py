@@ -21,39 +21,18 @@ import addon_utils  # noqa: E402  (ships with bpy)
 import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-BLENDER_EXT = Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
 TINY = "builtin:tiny"
 LONG = 120.0                    # seconds: a take long enough to cancel or kill mid-run
 
 
 # -- installation -------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def ext(tmp_path_factory):
+def ext(tmp_path_factory, install_extension):
     """Build the zip, install it into a fresh local repository, enable it; yields the add-on module."""
-    out = tmp_path_factory.mktemp("build")
-    subprocess.run([sys.executable, str(BLENDER_EXT), "build", "--source-dir", str(REPO), "--output-dir",
-                    str(out)], check=True, capture_output=True, timeout=300)
-    zips = list(out.glob("intercmdm-*.zip"))
-    assert len(zips) == 1
-    repo_dir = str(tmp_path_factory.mktemp("repo"))
-    bpy.ops.preferences.extension_repo_add(name="InterCMDM test repo", type="LOCAL",
-                                           use_custom_directory=True, custom_directory=repo_dir)
-    repos = bpy.context.preferences.extensions.repos
-    repo_index, repo = next((i, r) for i, r in enumerate(repos) if r.directory == repo_dir)
-    module = repo.module
-    bpy.ops.extensions.package_install_files(filepath=str(zips[0]), repo=module, enable_on_install=True)
-    name = f"bl_ext.{module}.intercmdm"
-    assert name in bpy.context.preferences.addons, list(bpy.context.preferences.addons.keys())
-    mod = sys.modules[name]
-    yield mod
-    mod.addon.operators.abort_running_job("tests done")
-    pid = mod.addon.operators.warm_worker_pid()
-    addon_utils.disable(name)
-    repos = bpy.context.preferences.extensions.repos
-    for i, r in enumerate(repos):
-        if r.module == module:
-            bpy.ops.preferences.extension_repo_remove(index=i, remove_files=True)
-            break
+    with install_extension(tmp_path_factory, "InterCMDM test repo") as mod:
+        yield mod
+        mod.addon.operators.abort_running_job("tests done")
+        pid = mod.addon.operators.warm_worker_pid()
     assert pid is None or pid_gone(pid), "disabling the add-on must stop its worker"
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -125,31 +124,11 @@ def test_save_refuses_shipped_invalid_and_existing(user_dir, tmp_path):
 
 # -- the add-on -------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def ext(tmp_path_factory):
+def ext(tmp_path_factory, install_extension):
     """The extension built into a zip, installed into a fresh local repository and enabled (as in
     test_addon.py); yields the add-on module."""
-    bpy = pytest.importorskip("bpy")
-    import addon_utils
-    blender_ext = Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
-    out = tmp_path_factory.mktemp("build")
-    subprocess.run([sys.executable, str(blender_ext), "build", "--source-dir", str(REPO), "--output-dir",
-                    str(out)], check=True, capture_output=True, timeout=300)
-    zips = list(out.glob("intercmdm-*.zip"))
-    assert len(zips) == 1
-    repo_dir = str(tmp_path_factory.mktemp("repo"))
-    bpy.ops.preferences.extension_repo_add(name="InterCMDM bone-map test repo", type="LOCAL",
-                                           use_custom_directory=True, custom_directory=repo_dir)
-    repo = next(r for r in bpy.context.preferences.extensions.repos if r.directory == repo_dir)
-    module = repo.module
-    bpy.ops.extensions.package_install_files(filepath=str(zips[0]), repo=module, enable_on_install=True)
-    name = f"bl_ext.{module}.intercmdm"
-    assert name in bpy.context.preferences.addons
-    yield sys.modules[name]
-    addon_utils.disable(name)
-    for i, r in enumerate(bpy.context.preferences.extensions.repos):
-        if r.module == module:
-            bpy.ops.preferences.extension_repo_remove(index=i, remove_files=True)
-            break
+    with install_extension(tmp_path_factory, "InterCMDM bone-map test repo") as mod:
+        yield mod
 
 
 @pytest.fixture
