@@ -46,28 +46,27 @@ def _log(*a):
     print(*a, file=sys.stderr, flush=True)
 
 
-def rss_mb() -> float:
+def _proc_status_mb(key: str) -> float:
+    """A memory line of /proc/self/status in MiB (ru_maxrss where /proc is missing)."""
     try:
         with open("/proc/self/status") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
+                if line.startswith(key + ":"):
                     return int(line.split()[1]) / 1024.0
     except OSError:
         pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def rss_mb() -> float:
+    """This process's current RSS in MiB."""
+    return _proc_status_mb("VmRSS")
 
 
 def peak_rss_mb() -> float:
     """This process's peak RSS in MiB: VmHWM (per address space, so a fresh exec starts from zero;
     ru_maxrss would carry the forking parent's peak into a child)."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return _proc_status_mb("VmHWM")
 
 
 def machine_info() -> dict:
