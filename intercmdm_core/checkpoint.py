@@ -63,7 +63,8 @@ def save_checkpoint(path: str | Path, config: InterCMDMConfig, tensors: dict[str
     return p
 
 
-def _header(file: Path) -> dict:
+def _header(file: Path) -> tuple[dict, int]:
+    """The safetensors JSON header of `file` and its length in bytes."""
     try:
         with open(file, "rb") as f:
             raw = f.read(8)
@@ -75,7 +76,7 @@ def _header(file: Path) -> dict:
             head = f.read(n)
             if len(head) < n:
                 raise CheckpointError(f"{file}: truncated header")
-            return json.loads(head)
+            return json.loads(head), n
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{file}: corrupt safetensors file ({exc})") from None
 
@@ -89,9 +90,8 @@ def load_checkpoint(path: str | Path | None) -> tuple[InterCMDMConfig, dict[str,
         config = InterCMDMConfig.from_dict(payload["config"])
     except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{cfile}: not a valid InterCMDM config ({exc})") from None
-    header = _header(wfile)
+    header, n = _header(wfile)
     size = wfile.stat().st_size
-    n = struct.unpack("<Q", open(wfile, "rb").read(8))[0]
     end = max((v["data_offsets"][1] for k, v in header.items() if k != "__metadata__"), default=0)
     if 8 + n + end > size:
         raise CheckpointError(f"{wfile}: truncated ({size} bytes, the header promises {8 + n + end})")

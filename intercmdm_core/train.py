@@ -305,13 +305,13 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
             g["lr"] = lr_at(step, steps, tc.vae_lr, tc.lr_milestones)
         recon, mu, logvar = model(x)
         terms = vae.loss_terms(x, recon, mu, logvar, mask=mask)
-        loss = terms["loss"] if isinstance(terms, dict) else terms
+        loss = terms["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(vae.parameters(), tc.grad_clip)
         opt.step()
         step += 1
-        last = {k: float(v.detach()) for k, v in (terms.items() if isinstance(terms, dict) else [("loss", loss)])}
+        last = {k: float(v.detach()) for k, v in terms.items()}
         bar.set_postfix(loss=f"{last['loss']:.4f}")
         bar.update(1)
         if step % log_every == 0 or step == steps:
@@ -411,7 +411,8 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
     if independent_fraction is None:
         independent_fraction = len(groups["independent"]) / max(1, len(kinds))
     dit = DSCausalDiT(cfg.dit).to(device)
-    model = dd.wrap(dit)
+    # the loss reads `model.cfg`; under DDP it calls the wrapper through a proxy that exposes it
+    model = _DDPProxy(dd.wrap(dit), dit) if dd.enabled else dit
     opt, gen, step, log = start_run(dit, "dit", tc.lr, out, dd, seed=seed, resume=resume)
     batch = tc.batch_size - tc.batch_size % dd.world
     sl = dd.local_slice(batch)
@@ -428,7 +429,7 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         ci = cap_index[idx]
         for g in opt.param_groups:
             g["lr"] = lr_at(step, steps, tc.lr, tc.lr_milestones, warmup=min(200, steps // 10))
-        total, count = blockwise_fm_loss(model if not dd.enabled else _DDPProxy(model, dit), z0,
+        total, count = blockwise_fm_loss(model, z0,
                                          tok[ci].to(device), tmk[ci].to(device), gen, tc,
                                          cond_dropout=cfg.dit.cond_dropout, token_mask=tmask[idx].to(device),
                                          forced_kind="independent" if use_indep else None,
