@@ -368,3 +368,41 @@ def mirror_features(features):
         return features.index_select(-1, idx) * sign
     f = np.asarray(features)
     return f[..., MIRROR_INDEX] * MIRROR_SIGN
+
+
+# ----------------------------------------------------------------------------- turning and moving
+
+def turn_features(features, yaw, shift=None):
+    """The features of the same motion turned about +y by ``yaw`` radians (about the origin) and then
+    moved on the ground by ``shift`` = (dx, dz) metres. Numpy or torch, same kind out.
+
+    ``features``: ``[..., T, 262]``; ``yaw``: a number or an array ``[...]`` (one angle per leading
+    index); ``shift``: None, ``(2,)`` or ``[..., 2]``. Positions turn and move, velocities only turn;
+    the 6D part (local rotations of joints 1..21) and the contacts do not change. Exact: it equals
+    ``encode`` of the turned and moved joints.
+    """
+    _check_features(features)
+    torch_in = _is_torch(features)
+    if torch_in:
+        import torch
+        lib, f = torch, features
+        yaw = torch.as_tensor(yaw, dtype=f.dtype, device=f.device)
+    else:
+        lib, f = np, np.asarray(features)
+        yaw = np.asarray(yaw, dtype=f.dtype)
+    lead = tuple(f.shape[:-2])
+    c, s = lib.cos(yaw), lib.sin(yaw)
+    c = c.reshape(tuple(c.shape) + (1, 1))
+    s = s.reshape(tuple(s.shape) + (1, 1))
+    out = f.clone() if torch_in else f.copy()
+    for sl in (POS, VEL):
+        xyz = f[..., sl].reshape(lead + (f.shape[-2], NUM_JOINTS, 3))
+        x, z = xyz[..., 0], xyz[..., 2]
+        nx, nz = c * x + s * z, -s * x + c * z          # rot_y(yaw) @ (x, y, z)
+        if sl is POS and shift is not None:
+            sh = lib.as_tensor(shift, dtype=f.dtype, device=f.device) if torch_in else np.asarray(shift, f.dtype)
+            sh = sh.reshape(tuple(sh.shape[:-1]) + (1, 1, 2))
+            nx, nz = nx + sh[..., 0], nz + sh[..., 1]
+        new = lib.stack([nx, xyz[..., 1], nz], -1)
+        out[..., sl] = new.reshape(lead + (f.shape[-2], 66))
+    return out

@@ -35,7 +35,7 @@ from .checkpoint import (CheckpointError, load_checkpoint, load_module_state, pr
 from .cli import command, resolve_device
 from .config import FRAMES_PER_LATENT, InterCMDMConfig
 from .dit import DSCausalDiT
-from .features import mirror_features
+from .features import POS, mirror_features, turn_features
 from .flow import blockwise_fm_loss
 from .vae import FeatureNormalizer, TemporalVAE
 
@@ -121,15 +121,19 @@ def _examples_from_sequence(seq) -> list[Example]:
 
 
 def rotate_features(f: np.ndarray, yaw: float) -> np.ndarray:
-    """Turn positions and velocities of features [..., 262] about +y by `yaw` radians (the 6D part
-    is local to the parents and the contacts are invariant)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    r = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=np.float32)
-    out = f.copy()
-    for sl in (slice(0, 66), slice(66, 132)):
-        xyz = out[..., sl].reshape(out.shape[:-1] + (22, 3))
-        out[..., sl] = (xyz @ r.T).reshape(out.shape[:-1] + (66,))
-    return out
+    """Turn features [..., 262] about +y by `yaw` radians (`features.turn_features`)."""
+    return turn_features(f, yaw)
+
+
+def draw_turns(n: int, tc, gen: torch.Generator):
+    """`n` random turns and ground moves for `turn_features`, as `TrainConfig` asks: yaw `[n]` uniform in
+    [0, 2 pi) (zeros without `vae_turn_aug`) and shift `[n, 2]` uniform over a disc of radius
+    `vae_shift_aug` metres."""
+    u = torch.rand(n, 3, generator=gen)
+    yaw = u[:, 0] * (2 * math.pi) if tc.vae_turn_aug else torch.zeros(n)
+    r = tc.vae_shift_aug * u[:, 1].sqrt()
+    a = u[:, 2] * (2 * math.pi)
+    return yaw, torch.stack([r * a.cos(), r * a.sin()], -1)
 
 
 def vae_windows(seqs: list[np.ndarray], clip: int, stride: int):
@@ -284,7 +288,18 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
     if mirror:
         seqs = list(seqs) + [mirror_features(s).astype(np.float32) for s in seqs]
     vae = TemporalVAE(cfg.vae)
-    vae.set_normalizer(FeatureNormalizer.fit(seqs))
+    augment = tc.vae_turn_aug or tc.vae_shift_aug > 0
+    if augment:   # statistics of the data as the VAE sees it: 8 random turns/moves of every sequence
+        gfit = torch.Generator().manual_seed(seed + 1)
+        fit_seqs = []
+        for s in seqs:
+            yaw, shift = draw_turns(8, tc, gfit)
+            fit_seqs += [turn_features(s, float(yaw[k]), shift[k].numpy()) for k in range(8)]
+    else:
+        fit_seqs = seqs
+    vae.set_normalizer(FeatureNormalizer.fit(fit_seqs))
+    weights = torch.ones(cfg.vae.in_dim)
+    weights[POS] = tc.vae_pos_weight
     x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)
     if init:   # start from another VAE checkpoint's weights (fine-tuning); the optimizer starts fresh
         _, itensors, _, ifolder = load_checkpoint(init)
@@ -298,13 +313,17 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
     bar = tqdm(total=steps, initial=step, desc="train-vae", disable=not (progress and dd.main), dynamic_ncols=True)
     t0, last = time.time(), {}
     while step < min(steps, stop_after or steps):
-        idx = torch.randint(0, len(x_all), (batch,), generator=gen)[sl]
-        x = vae.normalizer.normalize(x_all[idx].to(device))
-        mask = m_all[idx].to(device)
+        idx = torch.randint(0, len(x_all), (batch,), generator=gen)
+        xb = x_all[idx]
+        if augment:   # drawn for the global batch, so every DDP rank sees its part of the same batch
+            yaw, shift = draw_turns(batch, tc, gen)
+            xb = turn_features(xb, yaw, shift)
+        x = vae.normalizer.normalize(xb[sl].to(device))
+        mask = m_all[idx[sl]].to(device)
         for g in opt.param_groups:
             g["lr"] = lr_at(step, steps, tc.vae_lr, tc.lr_milestones)
         recon, mu, logvar = model(x)
-        terms = vae.loss_terms(x, recon, mu, logvar, mask=mask)
+        terms = vae.loss_terms(x, recon, mu, logvar, mask=mask, feature_weights=weights.to(device))
         loss = terms["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()

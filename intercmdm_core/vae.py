@@ -388,7 +388,8 @@ class TemporalVAE(nn.Module):
         return self.decode(z), mu, logvar
 
     def loss_terms(self, x: torch.Tensor, recon: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
-                   mask: torch.Tensor | None = None, rec_weight: float = 1.0) -> dict[str, torch.Tensor]:
+                   mask: torch.Tensor | None = None, rec_weight: float = 1.0,
+                   feature_weights: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Loss of eq. (1) and its parts.
 
         - `x`, `recon`: `[N, T, D]` (people already flattened into the batch) or `[B, P, T, D]`;
@@ -399,6 +400,9 @@ class TemporalVAE(nn.Module):
         - `mask` (optional, bool `[..., T]`, True = real frame) drops padded frames from `rec` and
           latent steps whose 4-frame window is entirely padding from `kl`.
 
+        - `feature_weights` (optional, `[D]`, non-negative): `rec` becomes the weighted mean over
+          features, `sum_d w_d (x_d - x̂_d)^2 / sum_d w_d` (all ones = the plain mean).
+
         Returns `{"loss", "rec", "kl"}`; `loss = rec_weight * rec + config.kl_weight * kl`.
         """
         if x.shape != recon.shape:
@@ -407,7 +411,14 @@ class TemporalVAE(nn.Module):
             raise ValueError(f"TemporalVAE.loss: mu {tuple(mu.shape)} / logvar {tuple(logvar.shape)} do not "
                              f"match x {tuple(x.shape)}")
         people = x.shape[1] if x.dim() == 4 else 1
-        se = (recon - x).pow(2).mean(-1)                           # [..., T]
+        if feature_weights is None:
+            se = (recon - x).pow(2).mean(-1)                       # [..., T]
+        else:
+            w = torch.as_tensor(feature_weights, dtype=x.dtype, device=x.device).reshape(-1)
+            if w.shape[0] != x.shape[-1] or bool((w < 0).any()) or float(w.sum()) <= 0:
+                raise ValueError(f"TemporalVAE.loss: feature_weights must be {x.shape[-1]} non-negative "
+                                 "numbers, not all zero")
+            se = ((recon - x).pow(2) * w).sum(-1) / w.sum()
         kl = kl_divergence(mu, logvar).mean(-1)                     # [..., T']
         if mask is None:
             rec_v, kl_v = se.mean(), kl.mean()

@@ -291,3 +291,21 @@ def test_mirroring():
     mt = F.mirror_features(torch.tensor(f))
     np.testing.assert_allclose(mt.numpy(), m, atol=1e-15)
     np.testing.assert_allclose(F.mirror_joints(torch.tensor(jc)).numpy(), mj, atol=1e-15)
+
+
+def test_turn_features_equals_encoding_the_turned_and_moved_joints():
+    rng = np.random.default_rng(3)
+    joints, _, _ = synthetic_motion(rng)
+    f = F.encode(joints)
+    yaw, shift = 0.9, np.array([1.5, -2.0])
+    moved = joints @ R.rot_y(yaw).T + np.array([shift[0], 0.0, shift[1]])
+    assert np.abs(F.turn_features(f, yaw, shift) - F.encode(moved)).max() < 1e-9
+    assert np.abs(F.turn_features(f, yaw) - F.encode(joints @ R.rot_y(yaw).T)).max() < 1e-9
+    # torch, one angle and one shift per batch item; the second item is left as it is
+    ft = torch.as_tensor(np.stack([f, f]))
+    out = F.turn_features(ft, torch.tensor([yaw, 0.0], dtype=ft.dtype),
+                          torch.tensor(np.stack([shift, np.zeros(2)]), dtype=ft.dtype))
+    assert torch.is_tensor(out)
+    assert np.abs(out[0].numpy() - F.encode(moved)).max() < 1e-9
+    assert torch.equal(out[1], ft[1])
+    assert np.array_equal(f, F.encode(joints))    # the input is not modified

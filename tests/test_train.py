@@ -12,7 +12,8 @@ import torch
 from intercmdm_core.checkpoint import load_checkpoint
 from intercmdm_core.config import InterCMDMConfig
 from intercmdm_core.text import RandomTextEncoder
-from intercmdm_core.train import Example, apply_overrides, lr_at, rotate_features, train_dit, train_vae
+from intercmdm_core.train import (Example, apply_overrides, draw_turns, lr_at, rotate_features, train_dit,
+                                  train_vae)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -95,8 +96,10 @@ def test_vae_and_dit_losses_fall_and_resume_is_exact(tmp_path):
         assert torch.equal(a[k], c[k]), k           # resume is bit for bit
 
 
-def test_vae_resume_is_exact(tmp_path):
-    cfg = tiny_cfg()
+@pytest.mark.parametrize("augment", [False, True])
+def test_vae_resume_is_exact(tmp_path, augment):
+    aug = dict(vae_turn_aug=True, vae_shift_aug=2.0, vae_pos_weight=3.0) if augment else {}
+    cfg = tiny_cfg(**aug)
     seqs = [p for f in synthetic_features(3) for p in f]
     a, b = tmp_path / "a", tmp_path / "b"
     train_vae(cfg, seqs, a, steps=12, ckpt_every=6, progress=False, mirror=False)
@@ -104,6 +107,23 @@ def test_vae_resume_is_exact(tmp_path):
     train_vae(cfg, seqs, b, steps=12, ckpt_every=6, progress=False, mirror=False, resume=True)
     ta, tb = load_checkpoint(a / "final")[1], load_checkpoint(b / "final")[1]
     assert all(torch.equal(ta[k], tb[k]) for k in ta)
+    if augment:   # the augmentation really is applied: statistics and weights differ from a plain run
+        c = tmp_path / "c"
+        train_vae(tiny_cfg(), seqs, c, steps=12, ckpt_every=6, progress=False, mirror=False)
+        tc = load_checkpoint(c / "final")[1]
+        assert not torch.equal(ta["vae.normalizer.std"], tc["vae.normalizer.std"])
+        assert not torch.equal(ta["vae.decoder.layers.0.weight"], tc["vae.decoder.layers.0.weight"])
+
+
+def test_draw_turns_covers_the_disc_and_turns_only_when_asked():
+    gen = torch.Generator().manual_seed(0)
+    tc = tiny_cfg(vae_turn_aug=True, vae_shift_aug=2.0).train
+    yaw, shift = draw_turns(4000, tc, gen)
+    assert yaw.min() >= 0 and yaw.max() < 2 * np.pi and yaw.std() > 1.5
+    r = shift.norm(dim=-1)
+    assert r.max() <= 2.0 + 1e-6 and abs(float((r < 1.0).float().mean()) - 0.25) < 0.03   # uniform area
+    yaw0, _ = draw_turns(10, tiny_cfg(vae_shift_aug=1.0).train, gen)
+    assert torch.equal(yaw0, torch.zeros(10))
 
 
 DDP_SCRIPT = r"""

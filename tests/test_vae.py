@@ -295,3 +295,20 @@ def test_feature_normalizer_fit_and_round_trip():
         FeatureNormalizer.fit([])
     with pytest.raises(ValueError, match="expected 262"):
         norm.normalize(torch.zeros(3, 5))
+
+
+def test_loss_feature_weights():
+    vae = TemporalVAE(VAEConfig.tiny())
+    torch.manual_seed(0)
+    x = torch.randn(2, 8, vae.in_dim)
+    recon = torch.randn(2, 8, vae.in_dim)
+    mu = torch.zeros(2, 2, vae.latent_dim)
+    plain = vae.loss_terms(x, recon, mu, mu)["rec"]
+    ones = vae.loss_terms(x, recon, mu, mu, feature_weights=torch.ones(vae.in_dim))["rec"]
+    assert torch.allclose(plain, ones)
+    w = torch.zeros(vae.in_dim)
+    w[5] = 2.0
+    only5 = vae.loss_terms(x, recon, mu, mu, feature_weights=w)["rec"]
+    assert torch.allclose(only5, (recon[..., 5] - x[..., 5]).pow(2).mean())
+    with pytest.raises(ValueError, match="feature_weights"):
+        vae.loss_terms(x, recon, mu, mu, feature_weights=torch.zeros(vae.in_dim))
