@@ -25,6 +25,7 @@ class VAEConfig:
     kernel_size: int = 3
     downsample: int = 4           # two stride-2 stages
     kl_weight: float = 1e-4       # lambda_KL (lambda_rec = 1)
+    root_relative: bool = False   # normalise joints 1..21 relative to the root (docs/DESIGN.md, VAE)
 
     @classmethod
     def base(cls) -> "VAEConfig":

@@ -297,7 +297,7 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
             fit_seqs += [turn_features(s, float(yaw[k]), shift[k].numpy()) for k in range(8)]
     else:
         fit_seqs = seqs
-    vae.set_normalizer(FeatureNormalizer.fit(fit_seqs))
+    vae.set_normalizer(FeatureNormalizer.fit(fit_seqs, root_relative=cfg.vae.root_relative))
     weights = torch.ones(cfg.vae.in_dim)
     weights[POS] = tc.vae_pos_weight
     x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)

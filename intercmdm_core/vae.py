@@ -188,8 +188,9 @@ class FeatureNormalizer(nn.Module):
     `min_std` (default 1e-2) so contacts and constant features cannot blow up.
     """
 
-    def __init__(self, mean, std, min_std: float = 1e-2):
+    def __init__(self, mean, std, min_std: float = 1e-2, root_relative: bool = False):
         super().__init__()
+        self.root_relative = bool(root_relative)
         mean = torch.as_tensor(np.asarray(mean, dtype=np.float32) if not torch.is_tensor(mean) else mean,
                                dtype=torch.float32).reshape(-1)
         std = torch.as_tensor(np.asarray(std, dtype=np.float32) if not torch.is_tensor(std) else std,
@@ -207,16 +208,31 @@ class FeatureNormalizer(nn.Module):
         return int(self.mean.shape[0])
 
     @classmethod
-    def identity(cls, dim: int) -> "FeatureNormalizer":
+    def identity(cls, dim: int, root_relative: bool = False) -> "FeatureNormalizer":
         """mean 0, std 1 (a placeholder until `fit` statistics are loaded)."""
-        return cls(torch.zeros(dim), torch.ones(dim))
+        return cls(torch.zeros(dim), torch.ones(dim), root_relative=root_relative)
+
+    @staticmethod
+    def relative(x, sign: float = -1.0):
+        """Root-relative change of basis of 262-d features (numpy or torch, same kind out): the
+        positions and velocities of joints 1..21 minus (`sign=-1`) or plus (`sign=+1`, the inverse)
+        those of the root, joint 0. The root itself, the 6D part and the contacts are unchanged."""
+        torch_in = torch.is_tensor(x)
+        out = x.clone() if torch_in else np.array(x, copy=True)
+        for a in (0, 66):   # positions, velocities
+            block = x[..., a:a + 66].reshape(tuple(x.shape[:-1]) + (22, 3))
+            moved = block[..., 1:, :] + sign * block[..., :1, :]
+            out[..., a + 3:a + 66] = moved.reshape(tuple(x.shape[:-1]) + (63,))
+        return out
 
     @classmethod
-    def fit(cls, features_list: Iterable, min_std: float = 1e-2) -> "FeatureNormalizer":
+    def fit(cls, features_list: Iterable, min_std: float = 1e-2, root_relative: bool = False) -> "FeatureNormalizer":
         """Statistics over every frame of every sequence.
 
         `features_list`: iterable of arrays/tensors `[..., T, D]` (e.g. `[T, 262]` per person or
-        `[2, T, 262]` per pair), without padding frames. Computed in float64.
+        `[2, T, 262]` per pair), without padding frames. Computed in float64. With `root_relative`
+        (262-d features only) the statistics are those of `relative(features)`, and `normalize` /
+        `denormalize` apply that change of basis and its inverse.
         """
         total = None
         sq = None
@@ -232,6 +248,8 @@ class FeatureNormalizer(nn.Module):
                 raise ValueError(f"FeatureNormalizer.fit: features_list[{i}] has {a.shape[-1]} features, "
                                  f"expected {dim}")
             a = a.reshape(-1, dim)
+            if root_relative:
+                a = cls.relative(a)
             if not np.isfinite(a).all():
                 raise ValueError(f"FeatureNormalizer.fit: features_list[{i}] contains NaN or inf")
             total = a.sum(0) if total is None else total + a.sum(0)
@@ -241,23 +259,28 @@ class FeatureNormalizer(nn.Module):
             raise ValueError("FeatureNormalizer.fit: features_list holds no frames")
         mean = total / count
         var = np.maximum(sq / count - mean * mean, 0.0)
-        return cls(mean, np.sqrt(var), min_std=min_std)
+        return cls(mean, np.sqrt(var), min_std=min_std, root_relative=root_relative)
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         """`[..., D]` raw features -> normalised."""
         self._check(x)
+        if self.root_relative:
+            x = self.relative(x, -1.0)
         return (x - self.mean.to(x)) / self.std.to(x)
 
     def denormalize(self, x: torch.Tensor) -> torch.Tensor:
         """`[..., D]` normalised -> raw features."""
         self._check(x)
-        return x * self.std.to(x) + self.mean.to(x)
+        x = x * self.std.to(x) + self.mean.to(x)
+        return self.relative(x, 1.0) if self.root_relative else x
 
     forward = normalize
 
     def _check(self, x: torch.Tensor) -> None:
         if x.shape[-1] != self.dim:
             raise ValueError(f"FeatureNormalizer: last dimension is {x.shape[-1]}, expected {self.dim}")
+        if self.root_relative and self.dim < 132:
+            raise ValueError("FeatureNormalizer: root_relative needs the 262-d feature layout")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -325,7 +348,7 @@ class TemporalVAE(nn.Module):
             CausalResUp(w, k),
             CausalConv1d(w, w, k), relu(), CausalConv1d(w, w, k), relu(), CausalConv1d(w, d, k),
         ])
-        self.normalizer = FeatureNormalizer.identity(d)
+        self.normalizer = FeatureNormalizer.identity(d, root_relative=c.root_relative)
 
     # -- helpers ----------------------------------------------------------------------------------
     @property
@@ -343,6 +366,9 @@ class TemporalVAE(nn.Module):
         """Copy `normalizer`'s statistics into `self.normalizer` (so they are saved with the VAE)."""
         if normalizer.dim != self.in_dim:
             raise ValueError(f"set_normalizer: normalizer has {normalizer.dim} features, VAE expects {self.in_dim}")
+        if normalizer.root_relative != self.normalizer.root_relative:
+            raise ValueError(f"set_normalizer: normalizer.root_relative={normalizer.root_relative}, but the VAE's "
+                             f"config.root_relative={self.normalizer.root_relative}")
         self.normalizer.mean.copy_(normalizer.mean)
         self.normalizer.std.copy_(normalizer.std)
 

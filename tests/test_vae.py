@@ -312,3 +312,29 @@ def test_loss_feature_weights():
     assert torch.allclose(only5, (recon[..., 5] - x[..., 5]).pow(2).mean())
     with pytest.raises(ValueError, match="feature_weights"):
         vae.loss_terms(x, recon, mu, mu, feature_weights=torch.zeros(vae.in_dim))
+
+
+def test_root_relative_normalizer():
+    rng = np.random.default_rng(1)
+    f = rng.normal(size=(2, 12, FEATURE_DIM))
+    rel = FeatureNormalizer.relative(f)
+    for a in (0, 66):   # joint 5 minus the root, for positions and velocities; the root is kept
+        np.testing.assert_allclose(rel[..., a + 15:a + 18], f[..., a + 15:a + 18] - f[..., a:a + 3])
+        np.testing.assert_array_equal(rel[..., a:a + 3], f[..., a:a + 3])
+    np.testing.assert_array_equal(rel[..., 132:], f[..., 132:])
+    np.testing.assert_allclose(FeatureNormalizer.relative(rel, 1.0), f, atol=1e-12)
+    norm = FeatureNormalizer.fit([f], root_relative=True)
+    x = torch.as_tensor(f, dtype=torch.float32)
+    z = norm.normalize(x)
+    assert z.reshape(-1, FEATURE_DIM).mean(0).abs().max() < 1e-5          # statistics of the relative basis
+    torch.testing.assert_close(norm.denormalize(z), x, rtol=0, atol=1e-5)
+    plain = FeatureNormalizer.fit([f])
+    assert not torch.allclose(plain.std, norm.std)
+    # the flag is part of the VAE's config and must agree with the normaliser given to it
+    vae = TemporalVAE(VAEConfig(width=32, latent_dim=16, root_relative=True))
+    vae.set_normalizer(norm)
+    assert vae.normalizer.root_relative
+    with pytest.raises(ValueError, match="root_relative"):
+        vae.set_normalizer(plain)
+    with pytest.raises(ValueError, match="root_relative"):
+        TemporalVAE(VAEConfig.tiny()).set_normalizer(norm)
