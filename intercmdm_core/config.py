@@ -131,6 +131,7 @@ class TrainConfig:
     vae_turn_aug: bool = False     # turn each training window by a random angle about +y
     vae_shift_aug: float = 0.0     # and move it on the ground by a random offset within this radius (m)
     vae_pos_weight: float = 1.0    # weight of the 66 position features in the reconstruction term
+    vae_root_weight: float = 0.0   # weight of the root's 3 position features instead (0: vae_pos_weight)
     grad_clip: float = 1.0
     lr_milestones: tuple = (0.5, 0.75)   # lr x0.1 at these fractions of the run ("twice", the paper)
 

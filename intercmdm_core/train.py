@@ -125,6 +125,19 @@ def rotate_features(f: np.ndarray, yaw: float) -> np.ndarray:
     return turn_features(f, yaw)
 
 
+def vae_feature_weights(cfg: InterCMDMConfig) -> torch.Tensor:
+    """Per-feature weights `[in_dim]` of the VAE's reconstruction term: 1, the 66 positions
+    `train.vae_pos_weight`, and the root's 3 positions `train.vae_root_weight` when that is > 0."""
+    tc = cfg.train
+    if tc.vae_pos_weight < 0 or tc.vae_root_weight < 0:
+        raise ValueError("train.vae_pos_weight and train.vae_root_weight must not be negative")
+    w = torch.ones(cfg.vae.in_dim)
+    w[POS] = tc.vae_pos_weight
+    if tc.vae_root_weight > 0:
+        w[0:3] = tc.vae_root_weight
+    return w
+
+
 def draw_turns(n: int, tc, gen: torch.Generator):
     """`n` random turns and ground moves for `turn_features`, as `TrainConfig` asks: yaw `[n]` uniform in
     [0, 2 pi) (zeros without `vae_turn_aug`) and shift `[n, 2]` uniform over a disc of radius
@@ -298,8 +311,7 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
     else:
         fit_seqs = seqs
     vae.set_normalizer(FeatureNormalizer.fit(fit_seqs, root_relative=cfg.vae.root_relative))
-    weights = torch.ones(cfg.vae.in_dim)
-    weights[POS] = tc.vae_pos_weight
+    weights = vae_feature_weights(cfg)
     x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)
     if init:   # start from another VAE checkpoint's weights (fine-tuning); the optimizer starts fresh
         _, itensors, _, ifolder = load_checkpoint(init)

@@ -13,7 +13,7 @@ from intercmdm_core.checkpoint import load_checkpoint
 from intercmdm_core.config import InterCMDMConfig
 from intercmdm_core.text import RandomTextEncoder
 from intercmdm_core.train import (Example, apply_overrides, draw_turns, lr_at, rotate_features, train_dit,
-                                  train_vae)
+                                  train_vae, vae_feature_weights)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -98,7 +98,7 @@ def test_vae_and_dit_losses_fall_and_resume_is_exact(tmp_path):
 
 @pytest.mark.parametrize("augment", [False, True])
 def test_vae_resume_is_exact(tmp_path, augment):
-    aug = dict(vae_turn_aug=True, vae_shift_aug=2.0, vae_pos_weight=3.0) if augment else {}
+    aug = dict(vae_turn_aug=True, vae_shift_aug=2.0, vae_pos_weight=3.0, vae_root_weight=9.0) if augment else {}
     cfg = tiny_cfg(**aug)
     seqs = [p for f in synthetic_features(3) for p in f]
     a, b = tmp_path / "a", tmp_path / "b"
@@ -170,3 +170,12 @@ def test_ddp_two_processes_match_one(tmp_path):
     assert len(one) == len(two) == 3
     for a, b in zip(one, two):
         assert a["loss"] == pytest.approx(b["loss"], rel=1e-5, abs=1e-6)
+
+
+def test_vae_feature_weights():
+    assert torch.equal(vae_feature_weights(tiny_cfg()), torch.ones(262))
+    w = vae_feature_weights(tiny_cfg(vae_pos_weight=4.0, vae_root_weight=50.0))
+    assert w[:3].tolist() == [50.0] * 3 and set(w[3:66].tolist()) == {4.0} and set(w[66:].tolist()) == {1.0}
+    assert set(vae_feature_weights(tiny_cfg(vae_pos_weight=4.0))[:66].tolist()) == {4.0}
+    with pytest.raises(ValueError, match="must not be negative"):
+        vae_feature_weights(tiny_cfg(vae_pos_weight=-1.0))
