@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduces the bundled demo checkpoint (intercmdm_core/checkpoints/demo) from the CMU data in
-# ../shared/data/cmu. About 11 + 16 min (VAE, two stages) + 20 min (DiT) on a 2-core CPU. See the model card.
+# ../shared/data/cmu. About 11 + 16 + 45 min (VAE, three stages) + 15 min (DiT) on a 2-core CPU. See the model card.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CMU=${CMU:-../shared/data/cmu}
@@ -13,7 +13,11 @@ $PY -m intercmdm_core train-vae --data cmu:$CMU --out runs/demo_vae --preset dem
 $PY -m intercmdm_core train-vae --data cmu:$CMU --out runs/demo_vae2 --init runs/demo_vae/final --preset demo \
     --steps 4000 --ckpt-every 250 --log-every 25 --device auto --holdout "$HOLDOUT" "${VAE_SET[@]}" \
     --set "train.lr_milestones=[0.85,0.95]"
-$PY -m intercmdm_core train-dit --data cmu:$CMU --vae runs/demo_vae2/final --out runs/demo_dit --preset demo \
+# stage 3: a warm restart from stage 2 at a lower lr
+$PY -m intercmdm_core train-vae --data cmu:$CMU --out runs/demo_vae3 --init runs/demo_vae2/final --preset demo \
+    --steps 5000 --ckpt-every 250 --log-every 25 --device auto --holdout "$HOLDOUT" "${VAE_SET[@]}" \
+    --set train.vae_lr=0.0003 --set "train.lr_milestones=[0.8,0.95]"
+$PY -m intercmdm_core train-dit --data cmu:$CMU --vae runs/demo_vae3/final --out runs/demo_dit --preset demo \
     --steps 3000 --ckpt-every 250 --log-every 25 --device auto --holdout "$HOLDOUT" \
     --independent-pairs 64 --independent-fraction 0.25 --mirror --yaws 4 \
     --set train.batch_size=16 --set train.seq_frames=144 --set train.lr=0.0003
