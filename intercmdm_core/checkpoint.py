@@ -14,6 +14,7 @@ import hashlib
 import json
 import struct
 from pathlib import Path
+from typing import BinaryIO
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -63,21 +64,30 @@ def save_checkpoint(path: str | Path, config: InterCMDMConfig, tensors: dict[str
     return p
 
 
+def read_header(f: BinaryIO, name) -> tuple[dict, int]:
+    """The safetensors JSON header read from the binary stream `f` (at its start) and the header's
+    length in bytes. `name` labels the errors (CheckpointError, a ValueError)."""
+    try:
+        raw = f.read(8)
+        if len(raw) < 8:
+            raise CheckpointError(f"{name}: truncated (no safetensors header)")
+        n = struct.unpack("<Q", raw)[0]
+        if n > 100_000_000:
+            raise CheckpointError(f"{name}: corrupt safetensors header")
+        head = f.read(n)
+        if len(head) < n:
+            raise CheckpointError(f"{name}: truncated header")
+        return json.loads(head), n
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{name}: corrupt safetensors file ({exc})") from None
+
+
 def _header(file: Path) -> tuple[dict, int]:
     """The safetensors JSON header of `file` and its length in bytes."""
     try:
         with open(file, "rb") as f:
-            raw = f.read(8)
-            if len(raw) < 8:
-                raise CheckpointError(f"{file}: truncated (no safetensors header)")
-            n = struct.unpack("<Q", raw)[0]
-            if n > 100_000_000:
-                raise CheckpointError(f"{file}: corrupt safetensors header")
-            head = f.read(n)
-            if len(head) < n:
-                raise CheckpointError(f"{file}: truncated header")
-            return json.loads(head), n
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+            return read_header(f, file)
+    except OSError as exc:
         raise CheckpointError(f"{file}: corrupt safetensors file ({exc})") from None
 
 

@@ -127,7 +127,7 @@ class TrainConfig:
     vae_epochs: int = 50
     vae_clip_frames: int = 64
     vae_clip_stride: int = 10
-    # VAE augmentations beyond the paper (off by default; the demo turns them on, docs/DESIGN.md):
+    # VAE training options beyond the paper (off by default; the demo uses vae_pos_weight, docs/DESIGN.md):
     vae_turn_aug: bool = False     # turn each training window by a random angle about +y
     vae_shift_aug: float = 0.0     # and move it on the ground by a random offset within this radius (m)
     vae_pos_weight: float = 1.0    # weight of the 66 position features in the reconstruction term

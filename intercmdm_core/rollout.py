@@ -9,8 +9,8 @@ by `window_blocks` (the trained 300 frames).
 """
 from __future__ import annotations
 
+import io
 import json
-import struct
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -18,6 +18,7 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from .checkpoint import read_header
 from .sampler import Denoiser, SegmentSpec, sample_segment, uncond_text
 from .timeline import Segment, Timeline
 
@@ -80,8 +81,7 @@ class RolloutState:
 
 
 def _read_metadata(data: bytes) -> dict:
-    n = struct.unpack("<Q", data[:8])[0]
-    header = json.loads(data[8:8 + n])
+    header, _ = read_header(io.BytesIO(data), "rollout state")
     return json.loads(header["__metadata__"]["intercmdm_state"])
 
 

@@ -120,11 +120,6 @@ def _examples_from_sequence(seq) -> list[Example]:
     return [Example(f, str(c), None, str(seq.id)) for c in (seq.captions or [""])]
 
 
-def rotate_features(f: np.ndarray, yaw: float) -> np.ndarray:
-    """Turn features [..., 262] about +y by `yaw` radians (`features.turn_features`)."""
-    return turn_features(f, yaw)
-
-
 def vae_feature_weights(cfg: InterCMDMConfig) -> torch.Tensor:
     """Per-feature weights `[in_dim]` of the VAE's reconstruction term: 1, the 66 positions
     `train.vae_pos_weight`, and the root's 3 positions `train.vae_root_weight` when that is > 0."""
@@ -311,12 +306,12 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
     else:
         fit_seqs = seqs
     vae.set_normalizer(FeatureNormalizer.fit(fit_seqs, root_relative=cfg.vae.root_relative))
-    weights = vae_feature_weights(cfg)
     x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)
     if init:   # start from another VAE checkpoint's weights (fine-tuning); the optimizer starts fresh
         _, itensors, _, ifolder = load_checkpoint(init)
         load_module_state(vae, itensors, "vae", ifolder)
     vae = vae.to(device)
+    weights = vae_feature_weights(cfg).to(device)
     model = dd.wrap(vae)
     opt, gen, step, log = start_run(vae, "vae", tc.vae_lr, out, dd, seed=seed, resume=resume)
     batch = min(tc.vae_batch_size, len(x_all))
@@ -335,7 +330,7 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, steps, tc.vae_lr, tc.lr_milestones)
         recon, mu, logvar = model(x)
-        terms = vae.loss_terms(x, recon, mu, logvar, mask=mask, feature_weights=weights.to(device))
+        terms = vae.loss_terms(x, recon, mu, logvar, mask=mask, feature_weights=weights)
         loss = terms["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -390,7 +385,7 @@ def encode_examples(vae: TemporalVAE, examples: list[Example], scale: float, seq
         aug = []
         for v in variants:
             aug.append(v)
-            aug += [rotate_features(v, float(rng.uniform(-np.pi, np.pi))) for _ in range(yaws - 1)]
+            aug += [turn_features(v, float(rng.uniform(-np.pi, np.pi))) for _ in range(yaws - 1)]
         for f in aug:
             n = f.shape[1]
             starts = [0] if n <= frames else list(range(0, n - frames + 1, max(block_frames, (n - frames) // 3 or 1)))

@@ -12,8 +12,9 @@ import torch
 from intercmdm_core.checkpoint import load_checkpoint
 from intercmdm_core.config import InterCMDMConfig
 from intercmdm_core.text import RandomTextEncoder
-from intercmdm_core.train import (Example, apply_overrides, draw_turns, lr_at, rotate_features, train_dit,
-                                  train_vae, vae_feature_weights)
+from intercmdm_core.features import turn_features
+from intercmdm_core.train import (Example, apply_overrides, draw_turns, lr_at, train_dit, train_vae,
+                                  vae_feature_weights)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -50,9 +51,9 @@ def test_overrides_and_lr_schedule():
     assert lr_at(80, 100, 1.0) == pytest.approx(0.01)
 
 
-def test_rotate_features_keeps_heights_and_turns_positions():
+def test_turn_features_keeps_heights_and_turns_positions():
     f = synthetic_features(1)[0]
-    r = rotate_features(f, np.pi / 2)
+    r = turn_features(f, np.pi / 2)
     pos, rpos = f[..., :66].reshape(2, -1, 22, 3), r[..., :66].reshape(2, -1, 22, 3)
     assert np.allclose(pos[..., 1], rpos[..., 1])
     assert np.allclose(rpos[..., 0], pos[..., 2], atol=1e-5) and np.allclose(rpos[..., 2], -pos[..., 0], atol=1e-5)

@@ -186,17 +186,6 @@ class PairDataset(Dataset):
 
     name = "pairs"
 
-
-    def _captions(self, ident: str, txt: Path):
-        """The captions of `ident` from `txt`, or None after rejecting it (missing or empty file)."""
-        if not txt.is_file():
-            self._reject(ident, f"missing caption file {txt}")
-            return None
-        caps = read_captions(txt)
-        if not caps:
-            self._reject(ident, f"caption file {txt} is empty")
-            return None
-        return caps
     def __init__(self, seq_frames: int, crop: str = "start", caption: str = "first", pad: str = "edge",
                  min_frames: int = 16, cache: bool = False):
         if seq_frames < 1:
@@ -221,6 +210,17 @@ class PairDataset(Dataset):
         self.rejected: list[tuple[str, str]] = []
 
     # -- bookkeeping ------------------------------------------------------------------------------
+    def _captions(self, ident: str, txt: Path):
+        """The captions of `ident` from `txt`, or None after rejecting it (missing or empty file)."""
+        if not txt.is_file():
+            self._reject(ident, f"missing caption file {txt}")
+            return None
+        caps = read_captions(txt)
+        if not caps:
+            self._reject(ident, f"caption file {txt} is empty")
+            return None
+        return caps
+
     def _reject(self, ident: str, reason: str) -> None:
         self.rejected.append((ident, reason))
         log.warning("%s: skipping %s: %s", self.name, ident, reason)
