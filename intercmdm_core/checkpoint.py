@@ -146,3 +146,27 @@ def model_id(folder: Path) -> str:
     with open(folder / WEIGHTS, "rb") as f:
         h.update(f.read(1 << 16))
     return h.hexdigest()[:16]
+
+
+def replace_weights(base, donor, prefix: str, out, extra: dict | None = None) -> Path:
+    """Write to `out` the checkpoint `base` with its `prefix.*` weights taken from `donor` (e.g. a VAE
+    whose decoder was fine-tuned on the same latents, into a full checkpoint). The two configs'
+    `prefix` sections must agree and the donor must hold exactly the same `prefix` tensors, with the
+    same shapes. `extra` entries are added to base's extra."""
+    cfg, tensors, bextra, bfolder = load_checkpoint(base)
+    dcfg, dtensors, _, dfolder = load_checkpoint(donor)
+    if getattr(cfg, prefix, None) is None:
+        raise CheckpointError(f"replace_weights: the config has no '{prefix}' section")
+    if getattr(cfg, prefix) != getattr(dcfg, prefix):
+        raise CheckpointError(f"{dfolder}: its '{prefix}' config differs from that of {bfolder}")
+    own = {k for k in tensors if k.startswith(prefix + ".")}
+    new = {k for k in dtensors if k.startswith(prefix + ".")}
+    if not own or own != new:
+        raise CheckpointError(f"{dfolder}: its '{prefix}' weights do not match those of {bfolder} "
+                              f"(missing {sorted(own - new)[:5]}, unexpected {sorted(new - own)[:5]})")
+    bad = [k for k in own if tensors[k].shape != dtensors[k].shape]
+    if bad:
+        raise CheckpointError(f"{dfolder}: '{bad[0]}' has shape {tuple(dtensors[bad[0]].shape)}, "
+                              f"{bfolder} has {tuple(tensors[bad[0]].shape)}")
+    tensors.update({k: dtensors[k] for k in own})
+    return save_checkpoint(out, cfg, tensors, {**bextra, **(extra or {})})

@@ -306,7 +306,7 @@ class RunLog:
 def start_run(module: torch.nn.Module, prefix: str, lr: float, out: Path, dd: Dist, *, seed: int, resume: bool):
     """Optimizer, the run's generator, the first step and the log; with `resume`, everything restored
     from `<out>/last` (weights of `prefix`, optimizer, RNG, step)."""
-    opt = torch.optim.AdamW(module.parameters(), lr=lr)
+    opt = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=lr)
     gen = torch.Generator().manual_seed(seed)
     step = 0
     log = RunLog(out, dd.main, resume)
@@ -343,12 +343,28 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
         fit_seqs = seqs
     vae.set_normalizer(FeatureNormalizer.fit(fit_seqs, root_relative=cfg.vae.root_relative))
     x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)
+    init_extra = {}
     if init:   # start from another VAE checkpoint's weights (fine-tuning); the optimizer starts fresh
-        _, itensors, _, ifolder = load_checkpoint(init)
+        _, itensors, init_extra, ifolder = load_checkpoint(init)
         load_module_state(vae, itensors, "vae", ifolder)
+    elif tc.vae_decoder_only:
+        raise ValueError("train.vae_decoder_only: needs --init, the VAE whose encoder (and latents) to keep")
+    for name in ("vae_bone_weight", "vae_acc_weight", "vae_latent_noise"):
+        if getattr(tc, name) < 0:
+            raise ValueError(f"train.{name} must not be negative")
     vae = vae.to(device)
     weights = vae_feature_weights(cfg).to(device)
-    model = dd.wrap(vae)
+    noise = 0.0
+    if tc.vae_decoder_only:   # the encoder (and the normaliser) stay as --init made them
+        vae.encoder.requires_grad_(False)
+        keep_scale = float(init_extra.get("latent_scale") or latent_scale(vae, seqs, device))
+        noise = tc.vae_latent_noise * keep_scale
+        model = dd.wrap(_DecodeOnly(vae))
+    elif tc.vae_latent_noise > 0:
+        raise ValueError("train.vae_latent_noise: only with train.vae_decoder_only (the decoder's robustness "
+                         "to the latents the DiT makes)")
+    else:
+        model = dd.wrap(vae)
     opt, gen, step, log = start_run(vae, "vae", tc.vae_lr, out, dd, seed=seed, resume=resume)
     batch = min(tc.vae_batch_size, len(x_all))
     batch -= batch % dd.world
@@ -365,13 +381,17 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
         mask = m_all[idx[sl]].to(device)
         for g in opt.param_groups:
             g["lr"] = lr_at(step, steps, tc.vae_lr, tc.lr_milestones)
-        recon, mu, logvar = model(x)
+        recon, mu, logvar = model(x, noise) if tc.vae_decoder_only else model(x)
         terms = vae.loss_terms(x, recon, mu, logvar, mask=mask, feature_weights=weights,
                                vel_weight=tc.vae_vel_weight)
+        if tc.vae_bone_weight > 0 or tc.vae_acc_weight > 0:
+            body = vae.body_terms(x, recon, mask)
+            terms.update(body)
+            terms["loss"] = terms["loss"] + tc.vae_bone_weight * body["bone"] + tc.vae_acc_weight * body["acc"]
         loss = terms["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(vae.parameters(), tc.grad_clip)
+        torch.nn.utils.clip_grad_norm_([p for p in vae.parameters() if p.requires_grad], tc.grad_clip)
         opt.step()
         step += 1
         last = {k: float(v.detach()) for k, v in terms.items()}
@@ -384,11 +404,29 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
             save_trainer(folder, opt, gen, step, {})
     bar.close()
     if dd.main and step == steps:
-        scale = latent_scale(vae, seqs, device)
+        scale = keep_scale if tc.vae_decoder_only else latent_scale(vae, seqs, device)
         save_checkpoint(out / "final", cfg, prefixed(vae, "vae"),
                         {"kind": "vae", "step": step, "latent_scale": scale, "final_losses": last})
     dd.barrier()
     return last
+
+
+class _DecodeOnly(torch.nn.Module):
+    """The VAE's forward for decoder-only fine-tuning: the (frozen) encoder without gradients, then
+    the decoder on `mu + noise * N(0, 1)` (the posterior sample, as in training, plus extra noise:
+    the DiT's latents are never exactly the encoder's)."""
+
+    def __init__(self, vae: TemporalVAE):
+        super().__init__()
+        self.vae = vae
+
+    def forward(self, x, noise: float = 0.0):
+        with torch.no_grad():
+            mu, logvar = self.vae.encode(x)
+            z = self.vae.reparameterize(mu, logvar)
+            if noise > 0:
+                z = z + noise * torch.randn_like(z)
+        return self.vae.decode(z), mu, logvar
 
 
 @torch.no_grad()

@@ -482,6 +482,40 @@ class TemporalVAE(nn.Module):
         loss = rec_weight * rec_v + self.config.kl_weight * kl_v + vel_weight * vel_v
         return {"loss": loss, "rec": rec_v, "kl": kl_v, "vel": vel_v}
 
+    def body_terms(self, x: torch.Tensor, recon: torch.Tensor, mask: torch.Tensor | None = None
+                   ) -> dict[str, torch.Tensor]:
+        """Two errors of the decoded *joints* (262-d features only), in cm², from normalised `x`, `recon`
+        `[N, T, D]` (denormalised here with `self.normalizer`):
+
+        - `bone`: the squared error of the 21 bone lengths (joint to parent) of every frame, averaged
+          over bones and real frames. Limb stretch is what it measures.
+        - `acc`: the squared norm of the second difference of the position error,
+          `e_{t+1} - 2 e_t + e_{t-1}` with `e = joints(recon) - joints(x)`, averaged over joints and
+          triples of real frames. A smooth error (an offset, a drift, a lag) costs nearly nothing; an
+          error that changes direction from frame to frame (jitter) costs up to 16 times its size.
+
+        `mask` (optional, bool `[N, T]`, True = real frame) leaves padded frames out.
+        """
+        if x.shape[-1] != 262:
+            raise ValueError(f"TemporalVAE.body_terms: needs the 262-d features, got {x.shape[-1]}")
+        from .skeleton import PARENTS
+        par = list(PARENTS[1:])
+        n = self.normalizer
+        px = n.denormalize(x)[..., :66].reshape(*x.shape[:-1], 22, 3) * 100.0       # cm
+        pr = n.denormalize(recon)[..., :66].reshape(*x.shape[:-1], 22, 3) * 100.0
+        lx = (px[..., 1:, :] - px[..., par, :]).norm(dim=-1)
+        lr = (pr[..., 1:, :] - pr[..., par, :]).norm(dim=-1)
+        bone = (lr - lx).pow(2).mean(-1)                                             # [..., T]
+        e = pr - px
+        acc = (e[..., 2:, :, :] - 2 * e[..., 1:-1, :, :] + e[..., :-2, :, :]).pow(2).sum(-1).mean(-1)
+        if mask is None:
+            return {"bone": bone.mean(), "acc": acc.mean()}
+        m = mask.to(device=x.device, dtype=torch.bool)
+        m3 = (m[..., 2:] & m[..., 1:-1] & m[..., :-2]).to(acc.dtype)
+        mf = m.to(bone.dtype)
+        return {"bone": (bone * mf).sum() / mf.sum().clamp_min(1.0),
+                "acc": (acc * m3).sum() / m3.sum().clamp_min(1.0)}
+
     def loss(self, x, recon, mu, logvar, mask=None, rec_weight: float = 1.0) -> torch.Tensor:
         """Scalar `rec_weight * MSE + kl_weight * KL` (see `loss_terms`)."""
         return self.loss_terms(x, recon, mu, logvar, mask=mask, rec_weight=rec_weight)["loss"]

@@ -180,3 +180,39 @@ def test_vae_feature_weights():
     assert set(vae_feature_weights(tiny_cfg(vae_pos_weight=4.0))[:66].tolist()) == {4.0}
     with pytest.raises(ValueError, match="must not be negative"):
         vae_feature_weights(tiny_cfg(vae_pos_weight=-1.0))
+
+
+def test_decoder_only_fine_tuning_keeps_the_encoder_and_its_latents(tmp_path):
+    """train.vae_decoder_only: the encoder, the normaliser and the latent scale stay those of --init
+    (so a DiT trained on its latents stays valid); the decoder learns, here with the body terms and
+    latent noise on; without --init it is refused."""
+    seqs = [p for f in synthetic_features(3) for p in f]
+    base = tmp_path / "base"
+    train_vae(tiny_cfg(), seqs, base, steps=12, ckpt_every=12, progress=False, mirror=False)
+    cfg = tiny_cfg(vae_decoder_only=True, vae_bone_weight=0.01, vae_acc_weight=0.01, vae_latent_noise=0.2)
+    ft = tmp_path / "ft"
+    train_vae(cfg, seqs, ft, steps=10, ckpt_every=10, log_every=5, progress=False, mirror=False,
+              init=str(base / "final"))
+    _, a, ea, _ = load_checkpoint(base / "final")
+    _, b, eb, _ = load_checkpoint(ft / "final")
+    assert eb["latent_scale"] == ea["latent_scale"]
+    enc = [k for k in a if k.startswith(("vae.encoder.", "vae.normalizer."))]
+    dec = [k for k in a if k.startswith("vae.decoder.")]
+    assert enc and dec
+    assert all(torch.equal(a[k], b[k]) for k in enc)
+    assert any(not torch.equal(a[k], b[k]) for k in dec)
+    log = read_log(ft)
+    assert {"bone", "acc"} <= set(log[-1]) and log[-1]["bone"] > 0
+    with pytest.raises(ValueError, match="needs --init"):
+        train_vae(cfg, seqs, tmp_path / "x", steps=2, progress=False, mirror=False)
+    with pytest.raises(ValueError, match="only with train.vae_decoder_only"):
+        train_vae(tiny_cfg(vae_latent_noise=0.1), seqs, tmp_path / "y", steps=2, progress=False, mirror=False)
+    # the fine-tuned VAE goes into another checkpoint in place of its VAE weights
+    from intercmdm_core.checkpoint import CheckpointError, replace_weights
+    merged = replace_weights(base / "final", ft / "final", "vae", tmp_path / "merged", {"note": 1})
+    _, m, em, _ = load_checkpoint(merged)
+    assert all(torch.equal(m[k], b[k]) for k in b) and em["note"] == 1 and em["latent_scale"] == ea["latent_scale"]
+    other = tmp_path / "other"
+    train_vae(apply_overrides(tiny_cfg(), ["vae.width=24"]), seqs, other, steps=1, progress=False, mirror=False)
+    with pytest.raises(CheckpointError, match="config differs"):
+        replace_weights(base / "final", other / "final", "vae", tmp_path / "bad")

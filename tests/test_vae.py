@@ -357,3 +357,45 @@ def test_velocity_term_charges_jitter_not_a_constant_offset():
     assert float(flip["loss"]) == pytest.approx(float(flip["rec"]) + 2.0 * 1.0 + vae.config.kl_weight * float(flip["kl"]))
     with pytest.raises(ValueError, match="vel_weight"):
         vae.loss_terms(x, x, mu, logvar, vel_weight=-1.0)
+
+
+def test_body_terms_measure_bone_stretch_and_jitter_in_cm2():
+    """bone: the squared bone-length error in cm²; acc: the squared second difference of the joint
+    error, zero for a constant offset or a steady drift, 16 a² for an error flipping ±a every frame."""
+    import torch as _t
+    from intercmdm_core.config import VAEConfig as _C
+    from intercmdm_core.features import encode
+    from intercmdm_core.skeleton import REST_OFFSETS, PARENTS
+    from intercmdm_core.vae import TemporalVAE as _V
+    vae = _V(_C(width=16, latent_dim=8))
+    rest = np.zeros((22, 3))
+    for k in range(1, 22):
+        rest[k] = rest[PARENTS[k]] + np.asarray(REST_OFFSETS)[k]
+    j = np.repeat(rest[None], 9, 0) + np.linspace(0, 0.5, 9)[:, None, None] * np.array([0, 0, 1.0])
+    x = _t.as_tensor(encode(j), dtype=_t.float32)[None]                       # [1, 8, 262]
+    none = vae.body_terms(x, x)
+    assert float(none["bone"]) == 0.0 and float(none["acc"]) == 0.0
+    moved = x.clone()
+    moved[..., 0:66] += 0.01                                                   # 1 cm offset of every joint
+    drift = x.clone()
+    drift[..., 0:66] += 0.01 * _t.arange(8.0)[None, :, None]                   # a steady drift
+    for y in (moved, drift):
+        t = vae.body_terms(x, y)
+        assert float(t["bone"]) == pytest.approx(0.0, abs=1e-6) and float(t["acc"]) == pytest.approx(0.0, abs=1e-4)
+    flip = x.clone()
+    sign = _t.tensor([(-1.0) ** t for t in range(8)])[None, :, None]
+    flip[..., 0:3] += 0.02 * sign * _t.tensor([1.0, 0, 0])                     # the root jitters ±2 cm in x
+    t = vae.body_terms(x, flip)
+    assert float(t["acc"]) == pytest.approx(16 * 2.0 ** 2 / 22, rel=1e-4)      # one joint of 22
+    stretch = x.clone().reshape(1, 8, 262)
+    p = stretch[..., 0:66].reshape(1, 8, 22, 3)
+    p[..., 4, :] += (p[..., 4, :] - p[..., 1, :]) * 0.1                        # left knee: thigh +10 %
+    t = vae.body_terms(x, stretch)
+    thigh = float(np.linalg.norm(rest[4] - rest[1])) * 100.0
+    mask = _t.ones(1, 8, dtype=_t.bool)
+    assert float(t["bone"]) > 0 and float(vae.body_terms(x, stretch, mask)["bone"]) == pytest.approx(float(t["bone"]))
+    # the thigh is 10 % longer; the shin changes too (its upper end moved); other bones are unchanged
+    assert float(t["bone"]) <= ((0.1 * thigh) ** 2 + (0.1 * thigh) ** 2 + 1e-3) / 21
+    assert float(t["bone"]) >= (0.1 * thigh) ** 2 / 21 - 1e-3
+    with pytest.raises(ValueError, match="262"):
+        _V(_C(width=8, latent_dim=4, in_dim=10)).body_terms(_t.zeros(1, 8, 10), _t.zeros(1, 8, 10))
