@@ -145,7 +145,9 @@ class CleanupConfig:
     checkpoint config without this section gets these defaults (on)."""
     enabled: bool = True           # run the pass in generate, demo, the worker and the add-on
     smooth: bool = True            # jitter: local quadratic fit
-    smooth_half_window: int = 4    # frames each side (never beyond the current block)
+    smooth_half_window: int = 4    # frames each side (ahead: at most lookahead_frames)
+    lookahead_frames: int = 4      # each block's last frames are held back and streamed with the next block
+    correction_half_window: int = 6    # the second smoothing fits the body's corrections over this many frames each side
     seam_blend_frames: int = 6     # a block starts where the previous one ended, blending over these frames
     adaptive_smoothing: bool = True    # smooth only motion that is noisy (clean mocap passes unsmoothed)
     noise_low: float = 2.0         # noise estimate (mm/frame) below which nothing is smoothed

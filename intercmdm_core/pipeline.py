@@ -6,7 +6,8 @@
 
 Model (`dit.py`, `vae.py`), sampler (`sampler.py`, `rollout.py`) and text encoder (`text.py`) are
 separate pieces; this file only wires them. The CLI, the worker and the Blender add-on all call
-`generate`, which streams every 12-frame block as soon as it is clean (`on_block`).
+`generate`, which streams every 12-frame block as soon as it is clean (`on_block`; the clean-up pass
+holds the last 4 frames of each block back until the next block is decoded).
 """
 from __future__ import annotations
 
@@ -173,14 +174,18 @@ class InterCMDMPipeline:
         """Generate (or, with `state`, extend) a take. See the module docstring of `rollout.py` for the
         semantics; `observed` [T, 22, 3] world joints selects reaction mode (the other person is the
         reactor). A segment may give each person its own caption (`text1`, `text2`; see timeline.py);
-        person p then cross-attends to its own caption only. on_block(start_frame, joints [2, 12, 22, 3])
-        streams every clean block.
+        person p then cross-attends to its own caption only. on_block(start_frame, joints [2, n, 22, 3])
+        streams the frames in order as they are clean, each call starting where the last one ended:
+        12-frame blocks without the clean-up pass; with it, the first call has 12 - L frames (L =
+        `cleanup.lookahead_frames`, the frames the pass holds back until the next block is decoded), then
+        12 each, and the last L at the end of the call.
         engine: a denoiser factory; by default (`cached=True`) the KV-cached `engine.StreamEngine` in
         `self.precision` (fp32 unless set: equal to the reference to ~1e-7), `cached=False` runs the
         uncached reference sampler.
         cleanup: run the physical clean-up pass (`motion/cleanup.py`) on every decoded block before it
-        is streamed and returned (default: the config's `cleanup.enabled`, on). It looks no further
-        ahead than the block; its state travels in `state.meta["cleanup"]`, so Extend continues it.
+        is streamed and returned (default: the config's `cleanup.enabled`, on). It looks L frames past
+        each block before it streams them (see on_block); at the end of the call it flushes them, so its
+        state in `state.meta["cleanup"]` holds nothing back, and Extend continues it (blending the seam).
         In reaction mode the observed person is never changed. Only joints are cleaned; `rotations`
         stay the decoder's.
         Raises GenerationCancelled (with the blocks done so far delivered) and ValueError for bad input.
@@ -229,20 +234,39 @@ class InterCMDMPipeline:
                 joints = np.stack([transform.invert(joints[p], 0) for p in range(2)])
                 rots = rots.copy()
                 rots[:, :, 0] = transform.rotation.T @ rots[:, :, 0]
-            if cleaner is not None:
-                joints = cleaner.push(joints, contacts=fn[:, :joints.shape[1], feat.CONTACT])
-            chunks_j.append(joints.astype(np.float32))
             chunks_r.append(rots.astype(np.float32))
+            if cleaner is not None:
+                # the pass holds back the last lookahead_frames of each block until the next block
+                # (or the flush below) is known: it streams what it has cleaned, in order
+                joints = cleaner.push(joints, contacts=fn[:, :joints.shape[1], feat.CONTACT])
+            emit(joints)
+
+        def emit(joints):
+            if joints.shape[1] == 0:
+                return
+            start = start_block * self.block_frames + sum(c.shape[1] for c in chunks_j)
+            chunks_j.append(joints.astype(np.float32))
             if on_block is not None:
-                on_block(b * self.block_frames, chunks_j[-1])
+                on_block(start, chunks_j[-1])
+
+        def flush():
+            # the end of the call (or a cancel): the frames held back are cleaned without look-ahead
+            # and streamed, so nothing stays held in the saved state
+            if cleaner is not None and cleaner.held_frames:
+                emit(cleaner.flush())
 
         st = state
         try:
-            st = rollout(self.dit, self.encode_text, timeline, steps=steps, stagger=sc.stagger,
-                         cfg_scale=cfg_scale, window_blocks=sc.window_blocks, seed=seed, shift=sc.shift,
-                         mask=mask, delta=delta, reactor=reactor, state=state, observed=obs_latents,
-                         observed_person=observed_person, model_id=self.model_id, denoiser_factory=engine,
-                         on_block=block_cb, on_step=on_progress, should_cancel=should_cancel)
+            try:
+                st = rollout(self.dit, self.encode_text, timeline, steps=steps, stagger=sc.stagger,
+                             cfg_scale=cfg_scale, window_blocks=sc.window_blocks, seed=seed, shift=sc.shift,
+                             mask=mask, delta=delta, reactor=reactor, state=state, observed=obs_latents,
+                             observed_person=observed_person, model_id=self.model_id, denoiser_factory=engine,
+                             on_block=block_cb, on_step=on_progress, should_cancel=should_cancel)
+            except GenerationCancelled:
+                flush()                            # the blocks done so far are all delivered
+                raise
+            flush()
         finally:
             if st is not None:
                 st.decoder_state = decoder.state_dict()
@@ -250,10 +274,10 @@ class InterCMDMPipeline:
                     st.meta["cleanup"] = cleaner.state_dict()
         if transform is not None and state is None:
             st.meta["transform"] = _transform_to_meta(transform)
-        n_new = len(chunks_j)
+        n_new = len(chunks_r)                     # decoded blocks (joints come in shifted chunks)
         joints = np.concatenate(chunks_j, axis=1) if chunks_j else np.zeros((2, 0, 22, 3), np.float32)
         rots = np.concatenate(chunks_r, axis=1) if chunks_r else np.zeros((2, 0, 22, 3, 3), np.float32)
-        assert n_new == st.next_block - start_block
+        assert n_new == st.next_block - start_block and joints.shape[1] == rots.shape[1]
         caps = [segment_captions(s) for s in st.segments]
         return Motion(joints=joints, rotations=rots, start_frame=start_block * self.block_frames,
                       boundaries=[b * self.block_frames for b in st.boundaries],

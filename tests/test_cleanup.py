@@ -194,14 +194,88 @@ def test_block_by_block_with_a_saved_state_equals_one_pass():
     first = np.concatenate([cu.push(pair[:, s:s + 12]) for s in range(0, 36, 12)], axis=1)
     state = json.loads(json.dumps(cu.state_dict()))                  # JSON round trip
     cu2 = CU.Cleanup.from_state(state)
-    rest = np.concatenate([cu2.push(pair[:, s:s + 12]) for s in range(36, 72, 12)], axis=1)
+    assert first.shape[1] == 36 - 4 and cu.held_frames == 4 and len(state["held"][0]) == 4
+    rest = np.concatenate([cu2.push(pair[:, s:s + 12]) for s in range(36, 72, 12)] + [cu2.flush()], axis=1)
     assert np.abs(np.concatenate([first, rest], axis=1) - whole).max() < 1e-9
+    assert cu2.held_frames == 0 and cu2.state_dict()["held"] is None and cu2.frames == 72
     with pytest.raises(ValueError, match="known version"):
         CU.Cleanup.from_state({"version": 99})
     with pytest.raises(ValueError, match="joints"):
         cu2.push(np.zeros((2, 12, 21, 3)))
     with pytest.raises(ValueError, match="people"):
         cu2.push(pair[:1, :12])
+
+
+def test_look_ahead_holds_back_frames_and_flush_gives_them_all():
+    rng = np.random.default_rng(7)
+    pair = np.stack([walker(50), walker(50, x=0.6)]) + rng.normal(0, 0.01, (2, 50, 22, 3))
+    cu = CU.Cleanup()
+    assert cu.flush().shape == (0, 0, 22, 3)                         # nothing pushed yet
+    outs = []
+    for a, b in ((0, 3), (3, 15), (15, 16), (16, 30), (30, 50)):     # any block sizes
+        outs.append(cu.push(pair[:, a:b]))
+        assert cu.held_frames == min(4, b) and sum(o.shape[1] for o in outs) == max(b - 4, 0)
+    assert outs[0].shape == (2, 0, 22, 3)                            # 3 frames: all held back
+    outs.append(cu.flush())
+    assert outs[-1].shape == (2, 4, 22, 3) and cu.held_frames == 0 and cu.frames == 50
+    assert cu.flush().shape == (2, 0, 22, 3)
+    out = np.concatenate(outs, axis=1)
+    assert out.shape == pair.shape and np.isfinite(out).all()
+    assert PH.physics_stats(out)["limb_length_variation_max"] < 1e-6
+    # with a look-ahead of twice the smoothing's half window both smoothings fit every frame but the
+    # last ones with their whole window, from final frames: the result does not depend on how the take
+    # was cut into blocks (with 4, the default, the first smoothing does not; the second fits the end
+    # of a block with provisional frames and blends; with none, every block end is fitted one-sided)
+    filt = {**ONLY, "smooth": True, "adaptive_smoothing": False}
+    whole = CU.cleanup_motion(pair, config=CleanupConfig(**filt, lookahead_frames=8), block=1000)
+    for block in (12, 5, 1):
+        assert np.abs(CU.cleanup_motion(pair, config=CleanupConfig(**filt, lookahead_frames=8), block=block)
+                      - whole).max() < 1e-9
+    d4, d0 = (np.abs(CU.cleanup_motion(pair, config=CleanupConfig(**filt, lookahead_frames=L)) - whole).max()
+              for L in (4, 0))
+    assert d4 < 5e-3 and d0 > 2 * d4
+
+
+def _seam_and_interior_acceleration(out):
+    acc = np.linalg.norm(out[:, 2:] - 2 * out[:, 1:-1] + out[:, :-2], axis=-1).mean(axis=(0, 2))   # frames 1..T-2
+    frame = np.arange(1, out.shape[1] - 1)
+    seam = np.isin(frame % 12, (11, 0))                              # the last frame of a block, the first
+    return acc[seam].mean(), acc[~seam].mean()
+
+
+def test_the_look_ahead_takes_the_jitter_out_of_the_block_seams():
+    rng = np.random.default_rng(11)
+    pair = np.stack([walker(240), walker(240, x=0.8)]) + rng.normal(0, 0.01, (2, 240, 22, 3))
+    for kw, ratio in (({**ONLY, "smooth": True}, 1.5), ({}, 1.2)):   # the smoothing alone, the whole pass
+        before = CU.cleanup_motion(pair, config=CleanupConfig(**kw, lookahead_frames=0))   # no look-ahead
+        after = CU.cleanup_motion(pair, config=CleanupConfig(**kw))
+        seam0, inner0 = _seam_and_interior_acceleration(before)
+        seam, inner = _seam_and_interior_acceleration(after)
+        assert seam0 > ratio * inner0                                # one-sided fits at the block ends
+        assert seam < 1.05 * inner and seam < 0.75 * seam0
+        assert PH.jitter(after) < PH.jitter(before)
+
+
+def test_old_states_and_configs_without_the_look_ahead_load():
+    rng = np.random.default_rng(5)
+    pair = np.stack([walker(48), walker(48, x=0.6)]) + rng.normal(0, 0.01, (2, 48, 22, 3))
+    cu = CU.Cleanup(CleanupConfig(lookahead_frames=0))
+    first = np.concatenate([cu.push(pair[:, s:s + 12]) for s in range(0, 24, 12)], axis=1)
+    state = json.loads(json.dumps(cu.state_dict()))
+    # a version 1 state (before the look-ahead): no held frames, a config without the new settings
+    for key in ("held", "held_contacts", "out_tail_emitted", "corr_tail", "corr_tail_emitted", "feet_tail",
+                "feet_tail_emitted"):
+        del state[key]
+    for key in ("lookahead_frames", "correction_half_window"):
+        del state["config"][key]
+    state["version"] = 1
+    cu2 = CU.Cleanup.from_state(state)
+    assert cu2.config.lookahead_frames == CleanupConfig().lookahead_frames and cu2.held_frames == 0
+    rest = np.concatenate([cu2.push(pair[:, s:s + 12]) for s in range(24, 48, 12)] + [cu2.flush()], axis=1)
+    out = np.concatenate([first, rest], axis=1)
+    assert out.shape == pair.shape and rest.shape[1] == 24
+    speed = np.linalg.norm(np.diff(out, axis=1), axis=-1).mean(axis=(0, 2))
+    assert speed[23] <= np.percentile(speed, 95)                     # no jump at the seam
 
 
 def test_planted_root_offsets_follow_the_low_foot():
@@ -253,13 +327,17 @@ def test_pipeline_cleans_streams_and_extends_without_a_seam(tiny_ckpt):
     assert np.abs(whole.joints - raw.joints).max() > 1e-3                    # the pass did something
     assert PH.physics_stats(whole.joints)["limb_length_variation_max"] < 1e-5
     assert PH.physics_stats(raw.joints)["limb_length_variation_max"] > 1e-3
-    # Extend: the state carries the pass; the result equals one uninterrupted run
+    # Extend: the state carries the pass, flushed (nothing held back); the result is one uninterrupted
+    # run up to the frames the first call flushed without look-ahead, and blends back into it after
     first = pipe.generate(parse_timeline({"segments": TL["segments"][:1]}), seed=3)
-    assert "cleanup" in first.state.meta
+    assert "cleanup" in first.state.meta and first.state.meta["cleanup"]["held"] is None
+    assert first.state.meta["cleanup"]["version"] == CU.STATE_VERSION and first.num_frames == 24
     state = RolloutState.from_bytes(first.state.to_bytes())
     rest = pipe.generate(parse_timeline({"segments": TL["segments"][1:]}), state=state)
     joined = np.concatenate([first.joints, rest.joints], axis=1)
-    assert np.abs(joined - whole.joints).max() < 1e-4
+    L = pipe.config.cleanup.lookahead_frames
+    assert np.abs(joined - whole.joints)[:, :24 - L].max() < 1e-4
+    assert np.abs(joined - whole.joints).max() < 0.05
     speed = np.linalg.norm(np.diff(joined, axis=1), axis=-1).mean(axis=(0, 2))   # mean joint speed [T-1]
     assert speed[first.joints.shape[1] - 1] <= np.percentile(speed, 95)      # no jump at the seam
 

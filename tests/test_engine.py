@@ -2,6 +2,7 @@
 rules that matter, bounded cache memory, streaming, options. No test asserts a time."""
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -247,8 +248,9 @@ def test_pipeline_engine_streams_the_same_blocks():
     got = []
     out = pipe.generate(tl, seed=3, engine=StreamEngine(pipe.dit, threads=1),
                         on_block=lambda f, j: got.append((f, j.shape)))
-    assert [f for f, _ in got] == list(range(0, out.num_frames, 12))
-    assert all(s == (2, 12, 22, 3) for _, s in got)
+    sizes = [s[1] for _, s in got]                     # the clean-up pass streams 8, 12, ..., 12, 4
+    assert [f for f, _ in got] == [0] + list(np.cumsum(sizes)[:-1]) and sum(sizes) == out.num_frames
+    assert all(s[0] == 2 and s[2:] == (22, 3) for _, s in got) and max(sizes) == 12
     assert torch.allclose(torch.as_tensor(out.joints), torch.as_tensor(ref.joints), atol=1e-4, rtol=1e-4)
 
 

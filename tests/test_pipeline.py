@@ -113,12 +113,25 @@ def test_generate_extend_and_npz(tiny_ckpt, tmp_path):
     whole = pipe.generate(parse_timeline(TL), seed=3, on_block=lambda f, j: blocks.append((f, j.shape)))
     assert whole.joints.shape == (2, 72, 22, 3) and whole.rotations.shape == (2, 72, 22, 3, 3)
     assert whole.boundaries == [0, 24, 60, 72]
-    assert [f for f, _ in blocks] == list(range(0, 72, 12)) and all(s == (2, 12, 22, 3) for _, s in blocks)
-    first = pipe.generate(parse_timeline({"segments": TL["segments"][:2]}), seed=3)
-    state = RolloutState.from_bytes(first.state.to_bytes())
-    rest = pipe.generate(parse_timeline({"segments": TL["segments"][2:]}), state=state)
-    assert rest.start_frame == 60
-    assert np.abs(np.concatenate([first.joints, rest.joints], 1) - whole.joints).max() < 1e-5
+    # the clean-up pass holds the last L frames of each block back until the next one is decoded: the
+    # streamed chunks start where the last one ended and cover the take (8, 12, ..., 12, 4 frames)
+    L = pipe.config.cleanup.lookahead_frames
+    starts, sizes = [f for f, _ in blocks], [s[1] for _, s in blocks]
+    assert L == 4 and starts == [0] + list(np.cumsum(sizes)[:-1]) and sum(sizes) == 72
+    assert sizes == [12 - L] + [12] * 5 + [L] and all(s[0] == 2 and s[2:] == (22, 3) for _, s in blocks)
+    raw_blocks = []
+    pipe.generate(parse_timeline(TL), seed=3, cleanup=False, on_block=lambda f, j: raw_blocks.append((f, j.shape)))
+    assert [f for f, _ in raw_blocks] == list(range(0, 72, 12)) and all(s == (2, 12, 22, 3) for _, s in raw_blocks)
+    for kw in ({"cleanup": False}, {}):
+        first = pipe.generate(parse_timeline({"segments": TL["segments"][:2]}), seed=3, **kw)
+        state = RolloutState.from_bytes(first.state.to_bytes())
+        rest = pipe.generate(parse_timeline({"segments": TL["segments"][2:]}), state=state, **kw)
+        assert rest.start_frame == 60 and first.num_frames == 60 and rest.num_frames == 12
+        one = whole.joints if kw == {} else pipe.generate(parse_timeline(TL), seed=3, **kw).joints
+        diff = np.abs(np.concatenate([first.joints, rest.joints], 1) - one)
+        # the model: exactly one run; the pass: the same up to the frames the first call flushed
+        # without look-ahead, then it blends into what the extension cleans (a few cm at most)
+        assert diff.max() < 1e-5 if kw else (diff[:, :60 - L].max() < 1e-5 and diff.max() < 0.05)
     path = tmp_path / "m.npz"
     whole.save_npz(path)
     back = Motion.load_npz(path)
@@ -258,12 +271,13 @@ def test_own_caption_only_under_the_independent_mask(open_pipe, cached):
 
 def test_caption_per_person_in_motion_npz_and_extend(open_pipe, tmp_path):
     segs = [{"text": "walk", "seconds": 0.4}, {"text1": "squat", "text2": "wave", "seconds": 0.4}]
-    whole = open_pipe.generate(parse_timeline({"segments": segs}), seed=1, steps=2)
+    # the model's output (the clean-up pass flushes at the end of a call, so its Extend is not bit-exact)
+    whole = raw_generate(open_pipe, parse_timeline({"segments": segs}), seed=1, steps=2)
     assert whole.captions == ["walk", "squat | wave"]
     assert whole.captions1 == ["walk", "squat"] and whole.captions2 == ["walk", "wave"]
-    first = open_pipe.generate(parse_timeline({"segments": segs[:1]}), seed=1, steps=2)
-    rest = open_pipe.generate(parse_timeline({"segments": segs[1:]}), steps=2,
-                              state=RolloutState.from_bytes(first.state.to_bytes()))
+    first = raw_generate(open_pipe, parse_timeline({"segments": segs[:1]}), seed=1, steps=2)
+    rest = raw_generate(open_pipe, parse_timeline({"segments": segs[1:]}), steps=2,
+                        state=RolloutState.from_bytes(first.state.to_bytes()))
     assert np.array_equal(np.concatenate([first.joints, rest.joints], 1), whole.joints)
     assert rest.captions1 == ["walk", "squat"] and rest.captions2 == ["walk", "wave"]
     whole.save_npz(tmp_path / "m.npz")

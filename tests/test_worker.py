@@ -147,13 +147,15 @@ def test_generate_streams_blocks_then_extend_continues(worker, tmp_path):
     progress = [e for e in events if e["event"] == "progress"]
     assert done["frames"] == 36 and done["start_frame"] == 0
     assert done["boundaries"] == [0, 24, 36] and done["masks"] == ["simultaneous", "leader_follower"]
-    assert [b["start_frame"] for b in blocks] == [0, 12, 24] and all(b["frames"] == 12 for b in blocks)
+    # the clean-up pass holds back the last 4 frames of each block until the next one (or the end)
+    assert [b["start_frame"] for b in blocks] == [0, 8, 20, 32] and [b["frames"] for b in blocks] == [8, 12, 12, 4]
     assert progress and progress[-1]["done"] == progress[-1]["total"]
     streamed = np.concatenate([np.asarray(b["joints"], np.float32) for b in blocks], axis=1)
     assert streamed.shape == (2, 36, 22, 3)
     with np.load(out) as d:
         np.testing.assert_allclose(streamed, d["joints"], atol=2e-5)
-    # Extend from the state: one more segment, exactly what one uninterrupted run gives.
+    # Extend from the state: one more segment; what one uninterrupted run gives, but for the seam (the
+    # first call flushed its last 4 frames without look-ahead; the extension blends from them).
     ext = run_job(worker, {"cmd": "extend", "id": "e", "steps": 2, "seed": 3, "state": done["state"],
                            "timeline": [{"text": "walk", "seconds": 0.4}]})[-1]
     assert ext["event"] == "done", ext
@@ -165,9 +167,12 @@ def test_generate_streams_blocks_then_extend_continues(worker, tmp_path):
     assert q["event"] == "done" and q["frames"] == 36, q
     ext_blocks = run_job(worker, {"cmd": "extend", "id": "e2", "steps": 2, "seed": 3, "state": done["state"],
                                   "timeline": [{"text": "walk", "seconds": 0.4}]})
-    got = np.asarray([e for e in ext_blocks if e["event"] == "block"][0]["joints"], np.float32)
+    got = [e for e in ext_blocks if e["event"] == "block"]
+    assert [b["start_frame"] for b in got] == [36, 44] and [b["frames"] for b in got] == [8, 4]
+    got = np.concatenate([np.asarray(b["joints"], np.float32) for b in got], axis=1)
     with np.load(tmp_path / "w.npz") as d:
-        np.testing.assert_allclose(got, d["joints"][:, 36:48], atol=1e-4)
+        np.testing.assert_allclose(got, d["joints"][:, 36:48], atol=0.05)
+        np.testing.assert_allclose(streamed[:, :32], d["joints"][:, :32], atol=1e-4)
 
 
 def test_reaction_mode_with_observed_file(worker, tmp_path):

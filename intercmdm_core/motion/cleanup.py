@@ -6,22 +6,30 @@ Numpy only (the Blender add-on imports this module inside Blender, where torch m
     clean = cleanup_motion(joints)                     # a whole take, [2, T, 22, 3] (or [T, 22, 3])
     cu = Cleanup(config)                               # streaming: block by block
     for block in blocks:                               # [2, n, 22, 3] each, in order
-        out = cu.push(block, contacts=None)            # the same n frames, cleaned
+        out = cu.push(block, contacts=None)            # the frames cleaned now (see below)
+    out = cu.flush()                                   # the end of the take: the frames held back
     state = cu.state_dict()                            # JSON-able; Cleanup.from_state(state, config)
 
-Every block is cleaned as soon as it arrives, from that block and what came before it: the pass looks
-ahead **zero frames beyond the current block** (inside a block, the smoothing of frame i sees the
-block's frames up to i + ``smooth_half_window``). The state carries everything the next block needs
-(the last raw frames, the skeleton, the foot locks, the separation), so cleaning a take in one go or
-block by block, or generating it and extending it later, gives the same frames.
+**Look-ahead.** The pass holds back the last ``lookahead_frames`` (L, default 4) frames of every block
+and cleans them with the next block, once the frames after them are known: ``push`` returns the L
+frames held from before, then the block but its last L (the first block of a take gives n - L frames);
+``flush`` cleans what is held without look-ahead (one-sided, the end of a take or of a generate call)
+and returns it. So every frame but the last L of a take is smoothed with ``smooth_half_window``
+frames on both sides; there are no one-sided fits at the block seams. ``cleanup_motion`` is the
+same pushes (12-frame blocks) and one flush. The state carries everything the next block needs
+(the held frames, the last raw frames, the skeleton, the foot locks, the separation), so a take
+cleaned in one go (``cleanup_motion``) or pushed block by block (the same 12-frame blocks, then a
+flush) gives the same frames; a take generated and extended later is the
+same up to the frames the first call flushed, and blends from them (the seam).
 
-Steps, per block (docs/DESIGN.md, "Physical clean-up", gives every number):
+Steps, per emitted chunk (docs/DESIGN.md, "Physical clean-up", gives every number):
 
 1. **Jitter.** A local quadratic least-squares fit (Savitzky-Golay) over ``smooth_half_window``
-   frames each side, as far as the block and the previous raw frames reach; a parabola passes
-   unchanged (no lag), a clap keeps its peak. It is applied as strongly as the motion is noisy (a
-   per-person estimate from third vs second differences), so captured motion passes unsmoothed.
-   Each block starts where the previous one ended.
+   frames each side (at most L of them ahead); a parabola passes unchanged (no lag), a clap keeps its
+   peak. It is applied as strongly as the motion is noisy (a per-person estimate from third vs
+   second differences), so captured motion passes unsmoothed. A chunk starts where the previous one
+   ended: the previous last frame is refitted with the new frames and the difference blended out
+   over ``seam_blend_frames`` (after a flush, or when the noise weight changed).
 2. **Rigid bodies.** The bone lengths (and the shape of the pelvis and the chest, the joints with
    several children) are fixed from the first block of the take, or given (``bone_lengths``, e.g.
    from the target armature). Each frame is then rebuilt by forward kinematics: the pelvis and spine3
@@ -40,13 +48,20 @@ Steps, per block (docs/DESIGN.md, "Physical clean-up", gives every number):
    ``creep_speed``; a lock blends out over ``lock_blend_frames`` and lets go when the foot rises, moves
    fast, drifts away or the leg would over-stretch. A fast foot clears the floor. Two-bone leg IK
    (hip-knee-ankle, the knee keeping its bending plane) places the leg; feet stay above the floor.
-6. The smoothing, the rigid fit and the floor once more, so the corrections add no noise.
+6. **Second smoothing.** The corrections (steps 2-5) follow the noisy motion, so they add jitter of
+   their own, also to clean motion: they are smoothed fully, whatever the noise estimate (the body's,
+   steps 2-4, over ``correction_half_window`` frames each side; the feet's over
+   ``smooth_half_window``, so a planted foot stays planted), and the motion once more as strongly as
+   it is noisy. For the frames near the end of a chunk this needs the held frames corrected: they
+   go through steps 2-5 provisionally (the state is put back) and are cleaned for good with the
+   next block. Then the rigid fit and the floor once more.
 
 In reaction mode pass ``fixed=(o,)`` (0-based person index): that person is never changed, and all
 separation is done by the other.
 """
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import asdict
 
@@ -59,7 +74,15 @@ from .bodies import (CAPSULE_A, CAPSULE_B, CAPSULE_NAMES, CAPSULE_RADII, HAND_CA
 
 FPS = 30
 BLOCK_FRAMES = 12
-STATE_VERSION = 1
+STATE_VERSION = 2                # 2: frames held back for the look-ahead (``held``); 1 still loads
+# what the corrections change: kept aside while the look-ahead frames go through them provisionally
+# the arrays of the state (``state_dict``), all None until first needed
+_ARRAYS = ("raw_tail", "raw_tail_emitted", "out_tail", "out_tail_emitted", "corr_tail", "corr_tail_emitted",
+           "feet_tail", "feet_tail_emitted", "noise_hist", "noise_weight", "prev_out", "prev_body", "lock_on",
+           "lock_pos", "off", "blend_from", "blend_i", "prev_tgt", "sep", "sep_dir", "hand_w", "held",
+           "held_contacts")
+_SPECULATIVE = ("prev_body", "lock_on", "lock_pos", "off", "blend_from", "blend_i", "prev_tgt", "sep",
+                "sep_dir", "hand_w")
 # joints whose children move with them as one rigid body: pelvis (hips, spine1), spine3 (neck, collars)
 _MULTI = {0: (1, 2, 3), 9: (12, 13, 14)}
 _LEGS = ((1, 4, 7, 10), (2, 5, 8, 11))     # hip, knee, ankle, toe; left then right
@@ -163,9 +186,15 @@ class Cleanup:
         self.seconds = 0.0
         self.lengths = None if bone_lengths is None else np.asarray(bone_lengths, dtype=np.float64)
         self.rest = None               # {joint: [P, K, 3]} child offsets of the rigid multi-child joints
-        self.raw_tail = None           # [P, <=h, 22, 3] last raw frames (smoothing)
-        self.out_tail = None           # [P, <=h, 22, 3] last frames before the second smoothing
+        # the smoothings: the last frames each one fitted (h + 1 of them) and the fit it emitted last
+        self.raw_tail = None           # [P, <=h+1, 22, 3] last raw frames cleaned (first smoothing)
         self.raw_tail_emitted = None   # [P, 22, 3] the last frame of the first smoothing (the seam)
+        self.out_tail = None           # [P, <=h+1, 22, 3] ... of the first smoothing (second smoothing)
+        self.out_tail_emitted = None
+        self.corr_tail = None          # ... of the body corrections (rigid fit, floor, push apart)
+        self.corr_tail_emitted = None
+        self.feet_tail = None          # ... of the feet corrections
+        self.feet_tail_emitted = None
         self.noise_hist = None         # [P, <=noise_blocks] noise estimate of the last blocks (mm)
         self.noise_weight = None       # [P] how strongly each person is smoothed (0..1)
         self.prev_out = None           # [P, 22, 3] the last cleaned frame
@@ -179,6 +208,8 @@ class Cleanup:
         self.sep = None                # [1] separation distance of the previous frame
         self.sep_dir = None            # [3] horizontal direction person 2 -> person 1
         self.hand_w = None             # [2, 2] weight of each hand's kept contact (person, side)
+        self.held = None               # [P, <=lookahead, 22, 3] raw frames pushed, not yet cleaned
+        self.held_contacts = None      # [P, <=lookahead, 4] their model contacts (None: none given)
         self._wcache = {}
 
     # -- state ----------------------------------------------------------------------------------
@@ -189,17 +220,16 @@ class Cleanup:
         return {"version": STATE_VERSION, "fixed": list(self.fixed), "floor": self.floor, "fps": self.fps,
                 "frames": self.frames, "lengths": lst(self.lengths),
                 "rest": None if self.rest is None else {str(k): lst(v) for k, v in self.rest.items()},
-                "raw_tail": lst(self.raw_tail), "out_tail": lst(self.out_tail),
-                "raw_tail_emitted": lst(self.raw_tail_emitted),
-                "noise_hist": lst(self.noise_hist), "noise_weight": lst(self.noise_weight), "prev_out": lst(self.prev_out), "prev_body": lst(self.prev_body),
-                "lock_on": lst(self.lock_on), "lock_pos": lst(self.lock_pos), "off": lst(self.off),
-                "blend_from": lst(self.blend_from), "blend_i": lst(self.blend_i), "prev_tgt": lst(self.prev_tgt), "sep": lst(self.sep),
-                "sep_dir": lst(self.sep_dir), "hand_w": lst(self.hand_w), "config": asdict(self.config)}
+                **{k: lst(getattr(self, k)) for k in _ARRAYS}, "config": asdict(self.config)}
 
     @classmethod
     def from_state(cls, state: dict, config: CleanupConfig | None = None) -> "Cleanup":
-        """Continue a pass from ``state_dict()``. ``config`` defaults to the one stored in the state."""
-        if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
+        """Continue a pass from ``state_dict()``. ``config`` defaults to the one stored in the state (a
+        setting it lacks takes the code's default). A version 1 state (before the look-ahead) holds no
+        frames; its second smoothing kept other frames than this one does, so that smoothing starts
+        afresh (the first smoothing, which carries the seam, continues)."""
+        version = state.get("version") if isinstance(state, dict) else None
+        if version not in (1, STATE_VERSION):
             raise ValueError("cleanup state: not a clean-up state of a known version")
         if config is None:
             config = CleanupConfig(**{k: (tuple(v) if isinstance(v, list) else v)
@@ -212,44 +242,54 @@ class Cleanup:
             return None if v is None else np.asarray(v, dtype=dtype)
         cu.lengths = arr("lengths")
         cu.rest = None if state.get("rest") is None else {int(k): np.asarray(v) for k, v in state["rest"].items()}
-        for key in ("raw_tail", "out_tail", "raw_tail_emitted", "noise_hist", "noise_weight", "prev_out", "prev_body", "prev_tgt", "lock_pos", "off", "blend_from", "sep", "sep_dir", "hand_w"):
-            setattr(cu, key, arr(key))
-        cu.lock_on = arr("lock_on", bool)
-        cu.blend_i = arr("blend_i", np.int64)
+        for key in _ARRAYS:
+            setattr(cu, key, arr(key, bool if key == "lock_on" else np.int64 if key == "blend_i" else np.float64))
+        if version == 1:
+            cu.out_tail = None
         return cu
 
     # -- the steps ------------------------------------------------------------------------------
-    def _smooth(self, x, stage: str = "raw_tail"):
-        h = int(self.config.smooth_half_window)
+    def _smooth(self, x, stage: str = "raw_tail", future=None, weight=None, half=None):
+        """The quadratic fit of the frames ``x [P, n, 22, 3]`` (those emitted now), from the previous
+        frames (``stage``: the tail of this smoothing) and the look-ahead frames ``future [P, f, 22, 3]``
+        (held back: fitted too, but only provisionally, and not added to the tail). Returns
+        ``[P, n + f, 22, 3]``; the first n rows are final."""
+        h = int(self.config.smooth_half_window) if half is None else int(half)
         tail = getattr(self, stage)
         tail = tail if tail is not None else x[:, :0]
-        setattr(self, stage, np.concatenate([tail, x], axis=1)[:, -h:] if h > 0 else x[:, :0])
+        future = x[:, :0] if future is None else future
+        # h + 1 frames: the fit of the next frames needs h, the refit of the last one (the seam) h + 1
+        setattr(self, stage, np.concatenate([tail, x], axis=1)[:, -(h + 1):] if h > 0 else x[:, :0])
+        seq = np.concatenate([x, future], axis=1)
         if h <= 0 or not self.config.smooth:
-            return x
-        key = (tail.shape[1], x.shape[1])
+            return seq
+        key = (tail.shape[1], seq.shape[1], h)
         if key not in self._wcache:
-            self._wcache[key] = quadratic_weights(tail.shape[1], x.shape[1], h)
-        seq = np.concatenate([tail, x], axis=1)
+            self._wcache[key] = quadratic_weights(tail.shape[1], seq.shape[1], h)
+        seq = np.concatenate([tail, seq], axis=1)
         y = np.einsum("im,pmjk->pijk", self._wcache[key], seq)
         w = self.noise_weight if self.noise_weight is not None else np.ones(x.shape[0])
-        y = x + w[:, None, None, None] * (y - x)
-        # the seam (first smoothing only; the second must not undo the corrections): the previous
-        # block ended on a one-sided fit, and this block's data give a better fit of that last frame.
-        # Start from what was emitted, and blend the difference out.
-        last = self.raw_tail_emitted if stage == "raw_tail" else None
+        if weight is not None:
+            w = np.full(x.shape[0], float(weight))
+        y = seq[:, tail.shape[1]:] + w[:, None, None, None] * (y - seq[:, tail.shape[1]:])
+        # the seam: the frame emitted last may have been fitted with fewer frames after it than are
+        # known now (the end of a generate call, flushed one-sided; or the look-ahead frames of the
+        # second smoothing, corrected provisionally) or with another noise weight. Start from what was
+        # emitted, and blend the difference out.
+        last = getattr(self, stage + "_emitted")
         k = int(self.config.seam_blend_frames)
         if last is not None and k > 0 and tail.shape[1] >= 1:
-            key2 = ("last", tail.shape[1], x.shape[1])
+            key2 = ("last", tail.shape[1], seq.shape[1], h)
             if key2 not in self._wcache:
-                self._wcache[key2] = quadratic_weights(tail.shape[1] - 1, x.shape[1] + 1, h)[0]
+                self._wcache[key2] = quadratic_weights(tail.shape[1] - 1, seq.shape[1] - tail.shape[1] + 1, h)[0]
             refit = np.einsum("m,pmjk->pjk", self._wcache[key2], seq)
             refit = tail[:, -1] + w[:, None, None] * (refit - tail[:, -1])
             err = last - refit
             i = np.arange(1, y.shape[1] + 1, dtype=np.float64)
             fade = (1.0 - _smoothstep(i / k))[None, :, None, None]
             y = y + fade * err[:, None]
-        if stage == "raw_tail":
-            self.raw_tail_emitted = y[:, -1].copy()
+        if x.shape[1]:
+            setattr(self, stage + "_emitted", y[:, x.shape[1] - 1].copy())
         return y
 
     def _measure_noise(self, x):
@@ -259,8 +299,11 @@ class Cleanup:
         over the last ``noise_blocks`` blocks sets the smoothing weight (0 below ``noise_low``, 1 above
         ``noise_high``), which changes by at most a third per block."""
         cfg = self.config
-        tail = self.raw_tail if self.raw_tail is not None else x[:, :0]
-        seq = np.concatenate([tail, x], axis=1)
+        # the raw frames just before this block (those already cleaned, then those held back)
+        before = [t for t in (self.raw_tail, self.held) if t is not None]
+        before = np.concatenate(before, axis=1) if before else x[:, :0]
+        h = int(cfg.smooth_half_window)
+        seq = np.concatenate([before[:, before.shape[1] - min(h, before.shape[1]):], x], axis=1)
         P = x.shape[0]
         if seq.shape[1] >= 4:
             d3 = np.median(np.linalg.norm(np.diff(seq, 3, axis=1), axis=-1).reshape(P, -1), axis=1)
@@ -556,9 +599,11 @@ class Cleanup:
 
     # -- public ---------------------------------------------------------------------------------
     def push(self, joints, contacts=None) -> np.ndarray:
-        """Clean the next block: ``joints [P, n, 22, 3]`` (P = 1 or 2, metres, y-up, at ``fps``),
-        ``contacts`` optional ``[P, n, 4]`` model foot contacts (order 7, 10, 8, 11). Returns the
-        cleaned ``[P, n, 22, 3]`` (float64). People in ``fixed`` come back unchanged."""
+        """Take the next block: ``joints [P, n, 22, 3]`` (P = 1 or 2, metres, y-up, at ``fps``),
+        ``contacts`` optional ``[P, n, 4]`` model foot contacts (order 7, 10, 8, 11). Returns the frames
+        cleaned now (float64): those held back from the previous block, then this block's but its last
+        ``lookahead_frames``, which wait for the next block (or ``flush``). People in ``fixed`` come
+        back unchanged."""
         t0 = time.perf_counter()
         raw = np.asarray(joints, dtype=np.float64)
         if raw.ndim != 4 or raw.shape[0] not in (1, 2) or raw.shape[2:] != (NUM_JOINTS, 3):
@@ -567,33 +612,96 @@ class Cleanup:
             raise ValueError("joints: contain NaN or infinite values")
         if contacts is not None and np.shape(contacts) != raw.shape[:2] + (4,):
             raise ValueError(f"contacts: expected {raw.shape[:2] + (4,)}, got {np.shape(contacts)}")
+        people = self.prev_out if self.prev_out is not None else self.held
+        if people is not None and people.shape[0] != raw.shape[0]:
+            raise ValueError(f"joints: {raw.shape[0]} people, but this pass started with {people.shape[0]}")
         if raw.shape[1] == 0:
             return raw.copy()
-        if self.prev_out is not None and self.prev_out.shape[0] != raw.shape[0]:
-            raise ValueError(f"joints: {raw.shape[0]} people, but this pass started with {self.prev_out.shape[0]}")
-        cfg = self.config
-        if cfg.smooth:
+        if self.config.smooth:
             self._measure_noise(raw)
-        x = self._smooth(raw)
-        if self.rest is None:
-            self._measure_skeleton(x)
+        held = self.held if self.held is not None else raw[:, :0]
+        seq = np.concatenate([held, raw], axis=1)
+        cont = None
+        if contacts is not None or self.held_contacts is not None:
+            hc = self.held_contacts if self.held_contacts is not None else np.zeros(held.shape[:2] + (4,))
+            c = np.zeros(raw.shape[:2] + (4,)) if contacts is None else np.asarray(contacts, dtype=np.float64)
+            cont = np.concatenate([hc, c], axis=1)
+        n = max(seq.shape[1] - max(int(self.config.lookahead_frames), 0), 0)
+        self.held = seq[:, n:]
+        self.held_contacts = None if cont is None else cont[:, n:]
+        out = self._clean(seq[:, :n], None if cont is None else cont[:, :n], self.held, self.held_contacts)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    def flush(self) -> np.ndarray:
+        """Clean the frames held back (their fit sees no frames after them: the end of a take or of a
+        generate call) and return them, ``[P, k, 22, 3]`` (k <= ``lookahead_frames``; ``[0, 0, 22, 3]``
+        before anything was pushed). Afterwards nothing is held; a later ``push`` continues the take."""
+        if self.held is None:
+            return np.zeros((0 if self.prev_out is None else self.prev_out.shape[0], 0, NUM_JOINTS, 3))
+        t0 = time.perf_counter()
+        held, cont = self.held, self.held_contacts
+        self.held, self.held_contacts = None, None
+        out = self._clean(held, cont)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    @property
+    def held_frames(self) -> int:
+        """How many frames were pushed but not yet returned."""
+        return 0 if self.held is None else int(self.held.shape[1])
+
+    def _corrections(self, x, contacts):
+        """Rigid fit, floor, separation and feet of the first-smoothed frames ``x``; returns the
+        result and the result before the feet."""
+        cfg = self.config
         if cfg.rigid:
             smoothed, x = x, self._rigid(x)
         else:
             smoothed = None
         if cfg.floor:
             x = self._floor(x, smoothed)
+        before_push = x
         if cfg.separate and x.shape[0] == 2:
-            before_push = x
             x = self._separate(x)
-        else:
-            before_push = x
+        body = x
         if cfg.feet:
             x = self._feet(x, contacts, before_push)
+        return x, body
+
+    def _clean(self, raw, contacts, future=None, future_contacts=None):
+        """Clean the frames ``raw [P, n, 22, 3]`` for good, looking ahead at ``future`` (the frames held
+        back): both smoothings fit the frames near the end of ``raw`` with the frames after them. The
+        second smoothing needs those frames corrected: they go through the corrections provisionally,
+        and the state is put back afterwards (they are cleaned for good with the next block)."""
+        cfg = self.config
+        n = raw.shape[1]
+        if n == 0:
+            return raw.copy()
+        future = raw[:, :0] if future is None else future
+        x_all = self._smooth(raw, future=future)
+        if self.rest is None:
+            self._measure_skeleton(x_all)
+        smoothed = x_all[:, :n]
+        x, body = self._corrections(smoothed, contacts)
         if cfg.smooth:
-            # the corrections above are smooth but not noise-free: a second pass of the same smoothing,
-            # and the rigid skeleton again (so limb lengths stay exact)
-            x = self._smooth(x, "out_tail")
+            # the corrections are smooth but not noise-free (a foot lock, the push apart and the rigid
+            # fit all follow the noisy motion). The second smoothing takes that out: the corrections
+            # are smoothed fully (the body's over correction_half_window frames, the feet's over
+            # smooth_half_window, so a planted foot stays planted), the motion once more as strongly as
+            # it is noisy; then the rigid skeleton again (limb lengths stay exact) and the floor.
+            s1a = body_a = x_a = None
+            if future.shape[1] and int(cfg.smooth_half_window) > 0:
+                saved = {k: copy.deepcopy(getattr(self, k)) for k in _SPECULATIVE}
+                s1a = x_all[:, n:]
+                x_a, body_a = self._corrections(s1a, future_contacts)
+                for k, v in saved.items():
+                    setattr(self, k, v)
+            y = self._smooth(smoothed, "out_tail", future=s1a)
+            y = y + self._smooth(body - smoothed, "corr_tail", None if s1a is None else body_a - s1a, weight=1.0,
+                                 half=cfg.correction_half_window)
+            y = y + self._smooth(x - body, "feet_tail", None if s1a is None else x_a - body_a, weight=1.0)
+            x = y[:, :n]
             if cfg.rigid:
                 x = self._rigid(x)
             if cfg.floor:
@@ -602,8 +710,7 @@ class Cleanup:
             if p < x.shape[0]:
                 x[p] = raw[p]
         self.prev_out = x[:, -1].copy()
-        self.frames += raw.shape[1]
-        self.seconds += time.perf_counter() - t0
+        self.frames += n
         return x
 
     @property
@@ -649,9 +756,9 @@ def planted_root_offsets(heights, errors, up, tau: float, leak: float, state=Non
 def cleanup_motion(joints, contacts=None, config: CleanupConfig | None = None, *, fixed=(),
                    floor: float = 0.0, bone_lengths=None, block: int = BLOCK_FRAMES, fps: float = FPS,
                    return_pass: bool = False):
-    """Clean a whole take block by block (exactly what streaming gives): ``joints [2, T, 22, 3]`` or
-    ``[T, 22, 3]``; returns the same shape (float64), and with ``return_pass`` also the ``Cleanup``
-    (its state and timing). See ``Cleanup`` for the arguments."""
+    """Clean a whole take block by block, then flush (exactly what streaming gives): ``joints
+    [2, T, 22, 3]`` or ``[T, 22, 3]``; returns the same shape (float64), and with ``return_pass`` also
+    the ``Cleanup`` (its state, nothing held, and timing). See ``Cleanup`` for the arguments."""
     j = np.asarray(joints, dtype=np.float64)
     single = j.ndim == 3
     if single:
@@ -660,6 +767,7 @@ def cleanup_motion(joints, contacts=None, config: CleanupConfig | None = None, *
     cu = Cleanup(config, fixed=fixed, floor=floor, bone_lengths=bone_lengths, fps=fps)
     out = [cu.push(j[:, s:s + block], None if contacts is None else contacts[:, s:s + block])
            for s in range(0, j.shape[1], block)]
+    out.append(cu.flush())
     res = np.concatenate(out, axis=1) if out else j.copy()
     res = res[0] if single else res
     return (res, cu) if return_pass else res
