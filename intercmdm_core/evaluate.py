@@ -599,6 +599,15 @@ def cmd_eval(argv):
     return _EVAL_SUB[argv[0]][0](argv[1:])
 
 
+def _save_dir(path) -> None:
+    """--save-dir: made if missing (with its parents); an existing file there is an error."""
+    if path is None:
+        return
+    if Path(path).exists() and not Path(path).is_dir():
+        raise ValueError(f"--save-dir: {path} exists and is not a folder")
+    Path(path).mkdir(parents=True, exist_ok=True)
+
+
 @_sub("recon", "VAE reconstruction MPJPE (m) on BVH files or a dataset")
 def cmd_recon(argv):
     p = argparse.ArgumentParser(prog="intercmdm eval recon",
@@ -659,8 +668,7 @@ def cmd_long_horizon(argv):
     from .timeline import load_timeline
     timeline = load_timeline(a.timeline)
     _check_timeline(timeline)
-    if a.save_dir is not None and not Path(a.save_dir).is_dir():
-        raise ValueError(f"--save-dir: {a.save_dir} is not a folder")
+    _save_dir(a.save_dir)
     strategies = list(dict.fromkeys(s for group in (a.strategy or [list(STRATEGIES)]) for s in group))
     pipe = _load_pipeline(a.checkpoint, a.device)
     pipe.precision = a.precision
@@ -834,8 +842,7 @@ def cmd_physics(argv):
         raise ValueError("--cleanup applies to --motion/--bvh; --generate cleans by default (--no-cleanup: raw)")
     if a.generate and not a.timeline:
         raise ValueError("--generate needs --timeline T.json")
-    if a.save_dir is not None and not Path(a.save_dir).is_dir():
-        raise ValueError(f"--save-dir: {a.save_dir} is not a folder")
+    _save_dir(a.save_dir)
     takes, info = [], {}
     if a.motion:
         from .pipeline import Motion
@@ -900,8 +907,7 @@ def cmd_captions(argv):
     unknown = [n for n in only if n not in names]
     if unknown:
         raise ValueError(f"--only: unknown suite name(s) {', '.join(unknown)}; choose from {', '.join(names)}")
-    if a.save_dir is not None and not Path(a.save_dir).is_dir():
-        raise ValueError(f"--save-dir: {a.save_dir} is not a folder")
+    _save_dir(a.save_dir)
     pipe = _load_pipeline(a.checkpoint, a.device)
     takes = []
     for entry in CAPTION_SUITE:

@@ -210,7 +210,7 @@ def test_cli_long_horizon(tiny_ckpt, tmp_path, capsys):
     tl.write_text(json.dumps({"segments": TIMELINE["segments"][:2]}))
     assert main(["eval", "long-horizon", "--timeline", str(tl), "--strategy", "latent",
                  "--strategy", "naive,composition", "--steps", "1", "--seed", "1",
-                 "--checkpoint", str(tiny_ckpt), "--save-dir", str(tmp_path)]) == 0
+                 "--checkpoint", str(tiny_ckpt), "--save-dir", str(tmp_path / "new" / "dir")]) == 0
     out = _json(capsys)
     assert list(out["strategies"]) == ["latent", "naive", "composition"]
     assert out["steps"] == 1 and out["seed"] == 1 and out["segments"] == 2 and out["prefix_blocks"] == 2
@@ -219,7 +219,11 @@ def test_cli_long_horizon(tiny_ckpt, tmp_path, capsys):
         assert row["pos_disc"] is not None and row["bnb_ratio"] is not None
         assert {"skating", "within_segment_jump", "seconds"} <= set(row)
     from intercmdm_core.pipeline import Motion
-    assert Motion.load_npz(tmp_path / "composition.npz").boundaries == [0, 12, 36]
+    assert Motion.load_npz(tmp_path / "new" / "dir" / "composition.npz").boundaries == [0, 12, 36]
+    capsys.readouterr()
+    assert main(["eval", "long-horizon", "--timeline", str(tl), "--checkpoint", str(tiny_ckpt),
+                 "--save-dir", str(tl)]) == 2                                   # a file in the way
+    assert "exists and is not a folder" in capsys.readouterr().err
 
 
 def test_cli_errors(tiny_ckpt, tmp_path, capsys):
