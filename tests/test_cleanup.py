@@ -153,6 +153,30 @@ def test_a_handshake_stays_a_handshake_when_the_bodies_are_pushed_apart():
     assert d1.max() < 0.09                                           # still holding hands
 
 
+def test_an_arm_reaching_into_the_other_body_is_moved_out():
+    """The push apart leaves the arms free; a wrist the motion puts into the other's belly is moved out
+    of the 0.10 m zone around the other's torso joints by arm IK (bone lengths kept), the rest stays."""
+    a = standing(36)
+    b = np.einsum("ij,tkj->tki", rot_y(np.pi), standing(36)) + [0.0, 0.0, 0.55]   # facing, 0.55 m apart
+    sh, el = a[:, 17], a[:, 19]
+    target = b[:, 3] + [0.0, 0.0, 0.0]                                # person 2's spine1
+    L1 = np.linalg.norm(el - sh, axis=-1)[:, None]
+    L2 = np.linalg.norm(a[:, 21] - el, axis=-1)[:, None]
+    a[:, 19], a[:, 21] = CU.two_bone_ik(sh, el, target, L1[:, 0], L2[:, 0])
+    pair = np.stack([a, b])
+    assert PH.physics_stats(pair)["joint_in_torso_share"] == 1.0
+    cfg = CleanupConfig(**{**ONLY, "separate": True, "rigid": True})
+    out = CU.cleanup_motion(pair, config=cfg)
+    s = PH.physics_stats(out)
+    assert s["joint_in_torso_share"] == 0.0 and s["limb_length_variation"] < 1e-9
+    lengths = PH.bone_lengths(out[0])
+    assert np.allclose(lengths, PH.bone_lengths(pair[0][:1]), atol=1e-6)
+    body = [k for k in range(22) if k not in (16, 17, 18, 19, 20, 21)]
+    assert np.abs(out[0][:, body] - pair[0][:, body]).max() < 0.05          # only the arm moved much
+    reach = np.linalg.norm(out[0, :, 21] - out[0, :, 17], axis=-1)
+    assert reach.min() > 0.2                                          # still reaching towards person 2
+
+
 def _clap(T=60):
     t = np.arange(T) / FPS
     x = np.where(t < 1.0, 2.0 * (1.0 - t), 0.0)                      # 2 m/s, then the hands meet

@@ -420,8 +420,55 @@ class Cleanup:
         self.sep_dir = u[-1]
         offs = sign * share[:, None, None] * s[None, :, None] * u[None]                # [2, n, 3]
         if not np.any(offs):
-            return self._hands_out(x, x, offs)
-        return self._hands_out(x, x + offs[:, :, None, :], offs)
+            return self._arms_out(self._hands_out(x, x, offs))
+        return self._arms_out(self._hands_out(x, x + offs[:, :, None, :], offs))
+
+    def _arms_out(self, x):
+        """No elbow or wrist within 0.10 m of the other's torso joints. The push apart leaves the arms
+        free (they reach, touch and hold), and a kept contact fades out before it gets that close; an
+        arm the motion itself puts into the other's body is moved out here, frame by frame: the elbow
+        and then the wrist go radially out of the nearest torso joint to ``_HAND_MARGIN`` past 0.10 m,
+        the wrist by two-bone arm IK (the bone lengths stay), the elbow by turning the upper arm (the
+        forearm follows). The second smoothing then smooths the correction like any other."""
+        free = self._free(2)
+        torso = list(TORSO_JOINTS)
+        reach = TORSO_NEAR_M + _HAND_MARGIN
+        out = None
+        n = x.shape[1]
+        rows = np.arange(n)
+        for p in free:
+            q = 1 - p
+            for sh, el, wr in _ARMS:
+                for j in (el, wr, el, wr):      # twice: out of one torso joint may be near the next
+                    src = x if out is None else out
+                    T = src[q][:, torso]                                          # [n, 5, 3]
+                    pos = src[p, :, j]
+                    d = pos[:, None] - T
+                    dist = np.linalg.norm(d, axis=-1)
+                    k = dist.argmin(-1)
+                    dk = dist[rows, k]
+                    inside = dk < reach
+                    if not inside.any():
+                        continue
+                    # away from the torso joint; a joint right on it goes out along the line between
+                    # the two pelvises
+                    away = src[p, :, 0] - src[q, :, 0]
+                    away[:, 1] = 0.0
+                    dirv = np.where((dk > 1e-6)[:, None], d[rows, k] / np.maximum(dk, 1e-9)[:, None],
+                                    _unit(away)[0])
+                    tgt = np.where(inside[:, None], T[rows, k] + dirv * reach, pos)
+                    if out is None:
+                        out = x.copy()
+                    L1, L2 = self.lengths[p, el - 1], self.lengths[p, wr - 1]
+                    if j == wr:
+                        e, w = two_bone_ik(out[p, :, sh], out[p, :, el], tgt, L1, L2)
+                        out[p, inside, el], out[p, inside, wr] = e[inside], w[inside]
+                    else:
+                        e = out[p, :, sh] + L1 * _unit(tgt - out[p, :, sh])[0]
+                        fore = out[p, :, wr] - out[p, :, el]
+                        out[p, inside, el] = e[inside]
+                        out[p, inside, wr] = e[inside] + fore[inside]
+        return x if out is None else out
 
     def _overlap(self, x):
         """Per frame, how far the bodies are inside each other (m, >= 0): the deepest overlap of the
@@ -706,6 +753,8 @@ class Cleanup:
                 x = self._rigid(x)
             if cfg.floor:
                 x = self._floor(x)
+            if cfg.separate and x.shape[0] == 2:
+                x = self._arms_out(x)     # what the smoothing let back in (a few frames at most)
         for p in self.fixed:
             if p < x.shape[0]:
                 x[p] = raw[p]
