@@ -41,7 +41,8 @@ Steps, per emitted chunk (docs/DESIGN.md, "Physical clean-up", gives every numbe
    the body capsules (``motion/bodies.py``, all but the arms) of the two people overlap by at most
    ``overlap_tolerance``, no joint but the arms comes within 0.10 m of the other's torso joints, and
    the pelvises are ``min_pelvis_gap`` apart. Hand-hand and hand-body contacts the motion had before
-   the push are kept by two-bone arm IK: the hand follows the body (or hand) it touched.
+   the push are kept by two-bone arm IK: the hand follows the body (or hand) it touched. An elbow or
+   wrist the motion puts within 0.10 m of the other's torso joints is moved out by arm IK.
 5. **Feet.** A foot joint (ankle, toe) is planted while it is low (``contact_heights``) and slow
    (``contact_speed``, or ``model_contact_speed`` when the model's contact feature says so). A
    planted joint is locked on the ground where it landed, creeping after the motion at most at
