@@ -96,6 +96,7 @@ class SamplerConfig:
     stagger: int = 2              # s: block b starts s steps after block b-1
     cfg_scale: float = 3.0
     window_blocks: int = 25       # attended context: 25 blocks = 75 tokens = 300 frames (trained length)
+    window_hop: int = 1           # the context's bottom moves in hops of this many blocks (sampler.view_bottom)
     shift: float = 1.0            # time-shift of the flow schedule (1 = uniform steps)
 
     @classmethod

@@ -144,18 +144,23 @@ class StreamEngine:
         # the batched bf16 matmul); fp32 / fp16: the stacked weights and one batched matmul for both
         # people; int8: one dynamic-quantized Linear per person (weights int8 per output channel)
         self.prepacked = bool(self.bf16 and self.device.type == "cpu" and _can_prepack())
+        # fp32 over an fp32 model: the model's matmul weights become views of the stacks (one copy)
+        share = precision == "fp32" and share_weights and model.layers[0].persons[0].q.weight.dtype == torch.float32
         with torch.no_grad():
-            stacks = [_stack_layer(layer, self.cdt) for layer in model.layers]
-            if self.prepacked:
-                stacks = [_prepack(W) for W in stacks]
-            elif precision == "int8":
-                stacks = [_quantize(W) for W in stacks]
-            # fp32 over an fp32 model: the model's matmul weights become views of the stacks (one copy)
-            share = precision == "fp32" and share_weights and model.layers[0].persons[0].q.weight.dtype == torch.float32
-            if share:
-                for layer, W in zip(model.layers, stacks):
+            stacks = []
+            for layer in model.layers:
+                # layer by layer, so that the model's old weights of a layer are freed before the next
+                # layer is stacked: the transient is one layer's weights (Base: 20 MiB), not all of
+                # them (160 MiB, which set the peak RSS of a generating process)
+                W = _stack_layer(layer, self.cdt)
+                if self.prepacked:
+                    W = _prepack(W)
+                elif precision == "int8":
+                    W = _quantize(W)
+                if share:
                     _share(layer, W)
-                _return_freed_memory()
+                    _return_freed_memory()
+                stacks.append(W)
             self.stack = [_views(W) for W in stacks]
         self.shares_weights = share
         self._levels: dict[float, int] = {}

@@ -239,7 +239,8 @@ class InterCMDMPipeline:
         st = state
         try:
             st = rollout(self.dit, self.encode_text, timeline, steps=steps, stagger=sc.stagger,
-                         cfg_scale=cfg_scale, window_blocks=sc.window_blocks, seed=seed, shift=sc.shift,
+                         cfg_scale=cfg_scale, window_blocks=sc.window_blocks, window_hop=sc.window_hop,
+                         seed=seed, shift=sc.shift,
                          mask=mask, delta=delta, reactor=reactor, state=state, observed=obs_latents,
                          observed_person=observed_person, model_id=self.model_id, denoiser_factory=engine,
                          on_block=block_cb, on_step=on_progress, should_cancel=should_cancel)

@@ -5,7 +5,8 @@ earlier block kept as clean context (no decode-encode cycle). The caption (and, 
 mask and delta) switch at segment boundaries. A segment's first block starts only once the previous
 segment is clean, so a run can stop after any segment and continue later from a `RolloutState`
 with exactly the result of one uninterrupted run, for every mask. The attended context is bounded
-by `window_blocks` (the trained 300 frames).
+by `window_blocks` (the trained 300 frames); its bottom moves in hops of `window_hop` blocks
+(`sampler.view_bottom`).
 
 Captions per person: a segment with the shared `text` alone (the old form) is conditioned with text
 [1, L, d_text], exactly as before; a segment that sets `text1` or `text2` is conditioned with text
@@ -135,14 +136,15 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
             state: RolloutState | None = None, observed: torch.Tensor | None = None,
             observed_person: int = 1, model_id: str = "", denoiser_factory: Callable | None = None,
             on_block: Callable | None = None, on_step: Callable | None = None,
-            should_cancel: Callable | None = None) -> RolloutState:
+            should_cancel: Callable | None = None, window_hop: int = 1) -> RolloutState:
     """Run every segment of `timeline` after `state` (or from scratch) and return the new state.
 
     encode_text(caption) -> (tokens [1, L, d_text], mask [1, L]), called once per distinct caption
     (a segment's per-person captions are combined by `text_condition`). observed: reaction mode, the given
     person's latents for the whole take [N*B, d_z] (DiT space); from a state, the state's own.
     on_block(abs_block, latents [2, B, d_z]) fires in order as blocks become clean; on_step(done,
-    total) counts iterations over the whole call. The state is updated segment by segment, so after a
+    total) counts iterations over the whole call. window_hop: the view's bottom moves in hops of this
+    many blocks (`sampler.view_bottom`; 1 = the hard crop). The state is updated segment by segment, so after a
     cancel it holds every completed segment.
     """
     bs = model.cfg.block_size
@@ -183,7 +185,8 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
         new = sample_segment(denoiser, state.latents, spec, block_size=bs, latent_dim=d, steps=steps,
                              stagger=stagger, window_blocks=window_blocks, seed=state.seed, shift=shift,
                              observed=obs, observed_person=state.observed_person or 1,
-                             on_block=on_block, on_step=step_cb, should_cancel=should_cancel)
+                             on_block=on_block, on_step=step_cb, should_cancel=should_cancel,
+                             window_hop=window_hop)
         state.latents = torch.cat([state.latents, new], dim=1)
         state.segments.append(_segment_dict(seg))
         state.boundaries.append(state.next_block)

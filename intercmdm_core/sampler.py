@@ -20,6 +20,16 @@ context, 25 blocks = 300 frames) ending at the front of the staircase (in reacti
 ahead to fill the window), always including every block in flight. Blocks that have not started are
 not fed, except as pure noise ahead of the front in reaction mode. The noise of block b is drawn from
 a generator seeded by (seed, b), so it does not depend on how a run is split into calls.
+
+The view's bottom `lo` (`view_bottom`): 0 while the view from block 0 fits in the window; past that,
+with `window_hop` H = 1, the lowest bottom that keeps the view within `window_blocks` (it moves with
+every block the front advances: a hard crop). With H > 1 it moves in hops of H blocks on a grid
+anchored at the segment's start: at a segment's first block the view holds window - H + 1 blocks, it
+grows with the front up to `window_blocks`, then `lo` hops by H. The view is never longer than the
+window (the context ranges over window - H + 1 .. window blocks once the take is past it), the grid
+depends only on absolute block positions (a take split into calls at segment boundaries is unchanged),
+and a cached denoiser recomputes its context once per hop, at a segment start where it recomputes
+anyway under the new caption (docs/ENGINE.md, "The window").
 """
 from __future__ import annotations
 
@@ -93,24 +103,41 @@ def uncond_text(text: torch.Tensor, text_mask: torch.Tensor):
     return torch.zeros_like(text), torch.zeros_like(text_mask, dtype=torch.bool)
 
 
+def view_bottom(s0: int, low: int, hi: int, window_blocks: int, window_hop: int = 1) -> int:
+    """The view's bottom block `lo` for a segment starting at absolute block s0, its lowest block in
+    flight s0 + low and the view's top hi (see the module docstring). window_hop = 1: the hard crop,
+    max(0, min(s0 + low, hi - window_blocks + 1))."""
+    need = hi - window_blocks + 1            # the lowest bottom that keeps the view within the window
+    if need <= 0:
+        lo = 0
+    else:                                    # the smallest point >= need of the grid s0 - window + m*H
+        base = s0 - window_blocks
+        lo = base + window_hop * -(-(need - base) // window_hop)
+    return max(0, min(s0 + low, lo))
+
+
 @torch.no_grad()
 def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec, *, block_size: int,
                    latent_dim: int, steps: int, stagger: int, window_blocks: int, seed: int,
                    shift: float = 1.0, observed: torch.Tensor | None = None, observed_person: int = 1,
                    on_block: Callable | None = None, on_step: Callable | None = None,
-                   should_cancel: Callable | None = None) -> torch.Tensor:
+                   should_cancel: Callable | None = None, window_hop: int = 1) -> torch.Tensor:
     """Generate `spec.num_blocks` blocks after `context`.
 
     context: clean latents [2, start_block*B, d_z] of every earlier block (only the last
     `window_blocks` are ever read). observed: [N_total*B, d_z] latents of the observed person for the
     whole take (reaction mode), or None. Returns the new blocks' clean latents [2, n*B, d_z].
     on_block(abs_block, latents [2, B, d_z]) fires as each block becomes clean; on_step(done, total)
-    after every iteration.
+    after every iteration. window_hop: the view's bottom moves in hops of this many blocks
+    (1 <= window_hop <= window_blocks; 1 = the hard crop; see `view_bottom`).
     """
     if stagger < 1:
         raise ValueError(f"stagger: must be >= 1, got {stagger}")
     if window_blocks < 1:
         raise ValueError(f"window_blocks: must be >= 1, got {window_blocks}")
+    if not isinstance(window_hop, int) or not 1 <= window_hop <= window_blocks:
+        raise ValueError(f"window_hop: must be a whole number from 1 to window_blocks ({window_blocks}), "
+                         f"got {window_hop!r}")
     bs, n, s0 = block_size, spec.num_blocks, spec.start_block
     dev = context.device
     if context.shape[1] != s0 * bs:
@@ -147,7 +174,7 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
         hi = s0 + front
         if reaction:
             hi = max(hi, min(total_obs_blocks - 1, s0 + low + window_blocks - 1))
-        lo = max(0, min(s0 + low, hi - window_blocks + 1))
+        lo = view_bottom(s0, low, hi, window_blocks, window_hop)
         zs, ks = [], []
         for b in range(lo, hi + 1):
             j = b - s0

@@ -66,12 +66,30 @@ MASKS = [dict(mask="simultaneous"), dict(mask="independent"),
 
 @pytest.mark.parametrize("m", MASKS, ids=lambda m: "-".join(str(v) for v in m.values()))
 @pytest.mark.parametrize("stagger", [1, 2])
-def test_equal_to_uncached_for_every_mask(model, m, stagger):
-    # two segments of 5 and 3 blocks with a 4-block window: context, a sliding window, a text switch
+@pytest.mark.parametrize("hop", [1, 2, 3])
+def test_equal_to_uncached_for_every_mask(model, m, stagger, hop):
+    # two segments of 5 and 3 blocks with a 4-block window: context, a sliding window (its bottom
+    # moving by every block, or in hops of 2 or 3 blocks), a text switch
     segs = [dict(m, text="first part", seconds=2.0), dict(m, text="second part", seconds=1.2)]
-    ref, out, eng = both(model, segs, stagger=stagger)
+    ref, out, eng = both(model, segs, stagger=stagger, window_hop=hop)
     assert rel(out, ref) < TOL
     assert eng.stats["calls"] > 0
+    if hop > 1:         # the hops change what is computed: not the hard crop's result
+        assert rel(out, both(model, segs, stagger=stagger)[0]) > 1e-3
+
+
+def test_window_hops_recompute_the_context_less(model):
+    # one long segment, block-causal mask: with the hard crop every advance of the front moves the
+    # view's bottom and recomputes the context; with hops of H only every H-th does
+    segs = [{"text": "a long walk", "seconds": 8.0, "mask": "simultaneous"}]        # 20 blocks
+    stats = {}
+    for hop in (1, 4):
+        ref, out, eng = both(model, segs, window_blocks=8, window_hop=hop)
+        assert rel(out, ref) < TOL
+        stats[hop] = dict(eng.stats)
+    assert stats[1]["slides"] == 20 - 8                # one slide per block past the window
+    assert stats[4]["slides"] == -(-(20 - 8) // 4)     # one per hop
+    assert stats[4]["context_tokens"] < stats[1]["context_tokens"] / 2
 
 
 def test_per_segment_mask_changes(model):
@@ -88,18 +106,19 @@ def test_per_segment_mask_changes(model):
 
 
 @pytest.mark.parametrize("observed_person,one_way", [(1, False), (2, False), (1, True), (2, True)])
-def test_equal_in_reaction_mode(model, observed_person, one_way):
+@pytest.mark.parametrize("hop", [1, 3])
+def test_equal_in_reaction_mode(model, observed_person, one_way, hop):
     observed = torch.randn(24 * 3, 8, generator=torch.Generator().manual_seed(3))
     r = 3 - observed_person
     segs = [{"text": "react", "seconds": 1.6, "mask": "reactive", "reactor": r, "one_way": one_way},
             {"text": "react more", "seconds": 1.2, "mask": "reactive", "reactor": r, "one_way": one_way}]
-    ref, out, _ = both(model, segs, observed=observed, observed_person=observed_person)
+    ref, out, _ = both(model, segs, observed=observed, observed_person=observed_person, window_hop=hop)
     assert rel(out, ref) < TOL
     assert torch.equal(out[observed_person - 1], observed[:out.shape[1]])
     # near the end of the observed take the view stops reaching ahead: exercise that too
     short = observed[:7 * 3]
     ref, out, _ = both(model, segs[:1] + [dict(segs[1], seconds=0.8)], observed=short,
-                       observed_person=observed_person, window_blocks=6)
+                       observed_person=observed_person, window_blocks=6, window_hop=hop)
     assert rel(out, ref) < TOL
 
 
@@ -113,14 +132,16 @@ def test_without_cfg_and_other_schedules(model):
     assert rel(out, ref) < TOL
 
 
-def test_stop_and_continue_equals_one_run(model):
+@pytest.mark.parametrize("hop", [1, 3])
+def test_stop_and_continue_equals_one_run(model, hop):
     segs = [{"text": "a", "seconds": 1.2}, {"text": "b", "seconds": 2.0, "mask": "leader_follower", "delta": 4},
             {"text": "c", "seconds": 1.2}]
+    kw = dict(KW, window_hop=hop)
     eng = StreamEngine(model, threads=1)
-    whole = rollout(model, encode, parse_timeline({"segments": segs}), denoiser_factory=eng, **KW)
-    first = rollout(model, encode, parse_timeline({"segments": segs[:1]}), denoiser_factory=eng, **KW)
+    whole = rollout(model, encode, parse_timeline({"segments": segs}), denoiser_factory=eng, **kw)
+    first = rollout(model, encode, parse_timeline({"segments": segs[:1]}), denoiser_factory=eng, **kw)
     rest = rollout(model, encode, parse_timeline({"segments": segs[1:]}), denoiser_factory=eng,
-                   state=RolloutState.from_bytes(first.to_bytes()), **KW)
+                   state=RolloutState.from_bytes(first.to_bytes()), **kw)
     assert torch.equal(rest.latents, whole.latents)
 
 

@@ -9,7 +9,7 @@ from intercmdm_core.config import DiTConfig, InterCMDMConfig
 from intercmdm_core.dit import DSCausalDiT
 from intercmdm_core.rollout import RolloutState, rollout
 from intercmdm_core.sampler import (Denoiser, SegmentSpec, block_noise, flow_schedule, sample_segment,
-                                    uncond_text)
+                                    uncond_text, view_bottom)
 from intercmdm_core.timeline import parse_timeline
 
 BS, D = 3, 8
@@ -26,11 +26,11 @@ class Spy:
         return torch.ones_like(z) * 0.5
 
 
-def run_spy(n=4, steps=5, stagger=2, window=25, seed=0, context_blocks=0, observed=None):
+def run_spy(n=4, steps=5, stagger=2, window=25, seed=0, context_blocks=0, observed=None, hop=1):
     spy = Spy()
     ctx = torch.randn(2, context_blocks * BS, D)
     out = sample_segment(spy, ctx, SegmentSpec(context_blocks, n), block_size=BS, latent_dim=D, steps=steps,
-                         stagger=stagger, window_blocks=window, seed=seed, observed=observed)
+                         stagger=stagger, window_blocks=window, seed=seed, observed=observed, window_hop=hop)
     return spy, out, ctx
 
 
@@ -79,6 +79,52 @@ def test_window_bounds_the_view_and_keeps_context_clean():
             if lo + i < 7:     # context blocks are given clean, at level 0
                 assert float(k[0, :, i].abs().max()) == 0.0
                 assert torch.equal(z[0, :, i * BS:(i + 1) * BS], ctx[:, (lo + i) * BS:(lo + i + 1) * BS])
+
+
+def test_view_bottom_hard_crop_and_hops():
+    for s0 in range(0, 40, 3):
+        for low in range(0, 6):
+            for hi in range(s0 + low, s0 + low + 12):
+                # window_hop 1 is the hard crop, exactly as before the option existed
+                assert view_bottom(s0, low, hi, 7, 1) == max(0, min(s0 + low, hi - 7 + 1))
+    W, H = 25, 10
+    for s0 in (0, 10, 13, 40, 97):
+        prev = None
+        for j in range(60):                # the front advancing through a segment of 60 blocks
+            hi, low = s0 + j, max(0, j - 9)
+            lo = view_bottom(s0, low, hi, W, H)
+            assert hi - lo + 1 <= W        # never longer than the window
+            if hi - W + 1 <= 0:
+                assert lo == 0             # a take shorter than the window never slides
+            else:
+                assert hi - lo + 1 >= W - H + 1
+                assert (lo - (s0 - W)) % H == 0            # on the grid anchored at the segment start
+            if prev is not None and lo != prev:
+                assert lo - prev == H or prev == 0          # moves only in hops of H
+            prev = lo
+    assert view_bottom(40, 0, 40, W, H) == 40 - W + H      # a segment's first block: W - H + 1 blocks
+
+
+@pytest.mark.parametrize("hop", [1, 2, 3])
+def test_window_hop_bounds_the_view_and_moves_its_bottom_in_hops(hop):
+    # 4 blocks in flight, a window of 6: hops up to 3 leave every block in flight in view
+    spy, _, ctx = run_spy(n=12, steps=4, stagger=1, window=6, context_blocks=7, hop=hop)
+    bottoms = []
+    for z, k, mask, pos in spy.calls:
+        nv = z.shape[2] // BS
+        assert 6 - hop + 1 <= nv <= 6 and mask.shape == (2 * nv * BS, 2 * nv * BS)
+        lo = int(pos[0]) // BS
+        bottoms.append(lo)
+        for i in range(nv):
+            if lo + i < 7:
+                assert float(k[0, :, i].abs().max()) == 0.0
+                assert torch.equal(z[0, :, i * BS:(i + 1) * BS], ctx[:, (lo + i) * BS:(lo + i + 1) * BS])
+    moves = [b - a for a, b in zip(bottoms, bottoms[1:]) if b != a]
+    assert moves and all(m == hop for m in moves)
+    with pytest.raises(ValueError, match="window_hop"):
+        run_spy(n=2, window=5, hop=6)
+    with pytest.raises(ValueError, match="window_hop"):
+        run_spy(n=2, window=5, hop=0)
 
 
 def test_same_seed_same_output_and_seed_matters():
@@ -167,23 +213,26 @@ def test_rollout_frames_and_boundaries(tiny_model):
 
 
 @pytest.mark.parametrize("split", [1, 2, 3])
-def test_stop_and_continue_equals_one_run(tiny_model, split):
-    whole = rollout(tiny_model, encode, parse_timeline({"segments": SEGS}), **KW)
-    first = rollout(tiny_model, encode, parse_timeline({"segments": SEGS[:split]}), **KW)
+@pytest.mark.parametrize("hop", [1, 3])
+def test_stop_and_continue_equals_one_run(tiny_model, split, hop):
+    kw = dict(KW, window_hop=hop)
+    whole = rollout(tiny_model, encode, parse_timeline({"segments": SEGS}), **kw)
+    first = rollout(tiny_model, encode, parse_timeline({"segments": SEGS[:split]}), **kw)
     saved = RolloutState.from_bytes(first.to_bytes())
-    rest = rollout(tiny_model, encode, parse_timeline({"segments": SEGS[split:]}), state=saved, **KW)
+    rest = rollout(tiny_model, encode, parse_timeline({"segments": SEGS[split:]}), state=saved, **kw)
     assert rest.boundaries == whole.boundaries
     assert torch.equal(rest.latents, whole.latents)
 
 
-def test_stop_and_continue_in_reaction_mode(tiny_model):
+@pytest.mark.parametrize("hop", [1, 3])
+def test_stop_and_continue_in_reaction_mode(tiny_model, hop):
     observed = torch.randn(12 * 3, 16)
-    kw = dict(KW, observed=observed, observed_person=1)
+    kw = dict(KW, observed=observed, observed_person=1, window_hop=hop)
     tl = [dict(s, mask="reactive", reactor=2) for s in SEGS[:3]]
     whole = rollout(tiny_model, encode, parse_timeline({"segments": tl}), **kw)
     first = rollout(tiny_model, encode, parse_timeline({"segments": tl[:1]}), **kw)
     rest = rollout(tiny_model, encode, parse_timeline({"segments": tl[1:]}),
-                   state=RolloutState.from_bytes(first.to_bytes()), **KW)
+                   state=RolloutState.from_bytes(first.to_bytes()), **dict(KW, window_hop=hop))
     assert torch.equal(rest.latents, whole.latents)
     assert torch.equal(whole.latents[0], observed[:whole.latents.shape[1]])
 
