@@ -427,6 +427,9 @@ def bench_preset(name: str, a) -> dict:
     from .pipeline import InterCMDMPipeline
 
     cfg = InterCMDMConfig.preset(name)
+    if a.window_hop is not None:
+        cfg.sampler.window_hop = a.window_hop
+        cfg.validate()
     steps = a.steps
     quick = a.quick
     lat_frames = (24, 48) if quick else LAT_FRAMES
@@ -443,7 +446,8 @@ def bench_preset(name: str, a) -> dict:
            "vae_params_m": round(sum(p.numel() for p in pipe.vae.parameters()) / 1e6, 2),
            "text_encoder": enc_name, "text_encoder_s_per_caption": round(text.seconds_per_caption, 4),
            "steps": steps, "cfg_scale": cfg.sampler.cfg_scale, "stagger": cfg.sampler.stagger,
-           "window_blocks": cfg.sampler.window_blocks, "block_frames": cfg.block_frames,
+           "window_blocks": cfg.sampler.window_blocks, "window_hop": cfg.sampler.window_hop,
+           "block_frames": cfg.block_frames,
            "rss_after_load_mb": round(rss_mb(), 1), "rss_before_load_mb": round(rss0, 1)}
     # share_weights=False: the naive (uncached) runs below read the model's own contiguous weights; the
     # scaling child shares them as a user's pipeline does (one copy, the deployment RSS)
@@ -587,6 +591,8 @@ def _run_scaling_child(name: str, a, precision: str, threads: int) -> dict:
            "--device", a.device, "--json"]
     if a.quick:
         cmd.append("--quick")
+    if a.window_hop is not None:
+        cmd += ["--window-hop", str(a.window_hop)]
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
@@ -631,7 +637,8 @@ def _scaling_child(name: str, a, cfg, scale_frames, seg) -> dict:
     x = np.array([v["captions"] - 1 for v in density.values()], dtype=float)
     y = np.array([v["total_s"] for v in density.values()])
     slope = float(np.polyfit(x, y, 1)[0])
-    return {"preset": name, "text_encoder": enc_name, "precision": a.precision, "scaling": scaling,
+    return {"preset": name, "text_encoder": enc_name, "precision": a.precision,
+            "window_hop": cfg.sampler.window_hop, "scaling": scaling,
             "caption_density": {"frames": frames, "runs": density}, "caption_change_s": round(slope, 4)}
 
 
@@ -726,6 +733,8 @@ def cmd_bench(argv):
     p.add_argument("--no-bf16", dest="bf16", action="store_false", help="skip the bf16 engine")
     p.add_argument("--no-int8", dest="int8", action="store_false", help="skip the int8 engine")
     p.add_argument("--skip-scaling", action="store_true", help="skip the length and caption-density runs")
+    p.add_argument("--window-hop", type=int, default=None,
+                   help="the sampler's window_hop (default: the preset's; 1 = the hard-crop window)")
     p.add_argument("--scaling-only", action="store_true", help=argparse.SUPPRESS)   # the child process
     p.add_argument("--precision", choices=PRECISIONS, default="fp32", help=argparse.SUPPRESS)
     a = p.parse_args(argv)

@@ -213,6 +213,10 @@ class InterCMDMConfig:
             raise ValueError("config: dit.hidden must split into heads of even width (RoPE)")
         if self.vae.downsample != FRAMES_PER_LATENT:
             raise ValueError("config: vae.downsample must be 4")
+        hop, win = self.sampler.window_hop, self.sampler.window_blocks
+        if not isinstance(hop, int) or isinstance(hop, bool) or not 1 <= hop <= win:
+            raise ValueError(f"config: sampler.window_hop must be a whole number from 1 to "
+                             f"sampler.window_blocks ({win}), got {hop!r}")
 
     @property
     def block_frames(self) -> int:

@@ -636,6 +636,13 @@ def cmd_recon(argv):
     return 0
 
 
+def _set_window_hop(pipe, hop) -> None:
+    """--window-hop: override the checkpoint's sampler.window_hop (validated against its window)."""
+    if hop is not None:
+        pipe.config.sampler.window_hop = int(hop)
+        pipe.config.validate()
+
+
 @_sub("long-horizon", "Pos Disc, B/NB ratio and skating: latent rollout vs naive vs composition")
 def cmd_long_horizon(argv):
     from .engine import PRECISIONS
@@ -654,6 +661,8 @@ def cmd_long_horizon(argv):
     p.add_argument("--save-dir", default=None, help="also write <strategy>.npz motions to this folder")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="the streaming engine's weight format (fp32 exact; bf16, fp16, int8 reduced)")
+    p.add_argument("--window-hop", type=_positive_int, default=None,
+                   help="the sampler's window_hop in blocks (default: the checkpoint's; 1 = hard crop)")
     _common(p)
     a = p.parse_args(argv)
     from .timeline import load_timeline
@@ -664,10 +673,12 @@ def cmd_long_horizon(argv):
     strategies = list(dict.fromkeys(s for group in (a.strategy or [list(STRATEGIES)]) for s in group))
     pipe = _load_pipeline(a.checkpoint, a.device)
     pipe.precision = a.precision
+    _set_window_hop(pipe, a.window_hop)
     out = long_horizon_report(pipe, timeline, strategies, seed=a.seed, steps=a.steps, cfg_scale=a.cfg,
                               mask=a.mask, prefix_blocks=a.prefix_blocks, save_dir=a.save_dir)
     out["timeline"] = str(a.timeline)
     out["precision"] = a.precision
+    out["window_hop"] = pipe.config.sampler.window_hop
     _print_json(out)
     return 0
 
@@ -826,6 +837,8 @@ def cmd_physics(argv):
     p.add_argument("--no-cleanup", action="store_true", help="--generate: measure the raw model (no clean-up pass)")
     p.add_argument("--cleanup", action="store_true",
                    help="--motion/--bvh: run the clean-up pass first, and report how far it moved the joints")
+    p.add_argument("--window-hop", type=_positive_int, default=None,
+                   help="--generate: the sampler's window_hop in blocks (default: the checkpoint's)")
     _common(p)
     a = p.parse_args(argv)
     if not a.generate and (a.timeline or a.save_dir or a.no_cleanup):
@@ -857,7 +870,9 @@ def cmd_physics(argv):
         from .timeline import load_timeline
         timeline = load_timeline(a.timeline)
         pipe = _load_pipeline(a.checkpoint, a.device)
-        info = {**_model_info(pipe), "timeline": str(a.timeline), "cleanup": not a.no_cleanup}
+        _set_window_hop(pipe, a.window_hop)
+        info = {**_model_info(pipe), "timeline": str(a.timeline), "cleanup": not a.no_cleanup,
+                "window_hop": pipe.config.sampler.window_hop}
         for seed in range(a.seed, a.seed + a.seeds):
             m = pipe.generate(timeline, seed=seed, steps=a.steps, cfg_scale=a.cfg, cleanup=not a.no_cleanup)
             name = f"{Path(a.timeline).stem}_s{seed}"

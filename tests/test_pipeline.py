@@ -7,7 +7,7 @@ import torch
 
 from intercmdm_core.checkpoint import CheckpointError
 from intercmdm_core.cli import main
-from intercmdm_core.config import InterCMDMConfig
+from intercmdm_core.config import InterCMDMConfig, SamplerConfig
 from intercmdm_core.pipeline import InterCMDMPipeline, Motion
 from intercmdm_core.rollout import RolloutState
 from intercmdm_core.timeline import TimelineError, load_timeline, loads_timeline, parse_timeline
@@ -285,3 +285,32 @@ def test_cli_generate_with_a_caption_per_person(tiny_ckpt, tmp_path, capsys):
     assert main(["generate", "--timeline", str(tl), "--out", str(out), "--checkpoint", str(tiny_ckpt)]) == 2
     err = capsys.readouterr().err
     assert "segment 1" in err and "'text1'" in err and "empty" in err
+
+
+def test_window_hop_in_the_config_and_through_generate(open_pipe):
+    # a config without the field (every checkpoint saved before it existed) gets the code's default
+    cfg = InterCMDMConfig.preset("demo").to_dict()
+    del cfg["sampler"]["window_hop"]
+    assert InterCMDMConfig.from_dict(cfg).sampler.window_hop == SamplerConfig().window_hop
+    for bad in (0, 26, 2.5, True):
+        cfg["sampler"]["window_hop"] = bad
+        with pytest.raises(ValueError, match="window_hop"):
+            InterCMDMConfig.from_dict(cfg)
+    # the pipeline passes it to the sampler: a 12-block take past the tiny window of 6 blocks
+    sc = open_pipe.config.sampler
+    old = sc.window_hop
+    segs = [{"text": "walk", "seconds": 2.4}, {"text": "wave", "seconds": 2.4}]
+    try:
+        out = {}
+        for hop in (1, 3):
+            sc.window_hop = hop
+            out[hop] = open_pipe.generate(parse_timeline({"segments": segs}), seed=1, cleanup=False)
+        assert np.abs(out[1].joints - out[3].joints).max() > 1e-4
+        ref = open_pipe.generate(parse_timeline({"segments": segs}), seed=1, cleanup=False, cached=False)
+        assert np.abs(ref.joints - out[3].joints).max() < 1e-4            # engine == uncached sampler
+        first = open_pipe.generate(parse_timeline({"segments": segs[:1]}), seed=1, cleanup=False)
+        rest = open_pipe.generate(parse_timeline({"segments": segs[1:]}),
+                                  state=RolloutState.from_bytes(first.state.to_bytes()), cleanup=False)
+        assert np.abs(np.concatenate([first.joints, rest.joints], 1) - out[3].joints).max() < 1e-5
+    finally:
+        sc.window_hop = old
