@@ -96,7 +96,12 @@ class SamplerConfig:
     stagger: int = 2              # s: block b starts s steps after block b-1
     cfg_scale: float = 3.0
     window_blocks: int = 25       # attended context: 25 blocks = 75 tokens = 300 frames (trained length)
-    window_hop: int = 1           # the context's bottom moves in hops of this many blocks (sampler.view_bottom)
+    # the view's bottom moves in hops of this many blocks on a grid anchored at each segment's start
+    # (sampler.view_bottom; 1 = the hard crop, moving with every block). 10 = the blocks in flight at
+    # 20 steps and stagger 2: a segment's first block sees 15 clean blocks (180 frames), the view grows
+    # to the window and then hops; measured: B/NB unchanged, context recomputed once per hop instead of
+    # once per block (docs/ENGINE.md, "The window"). A config without the field gets this default.
+    window_hop: int = 10
     shift: float = 1.0            # time-shift of the flow schedule (1 = uniform steps)
 
     @classmethod
@@ -109,7 +114,7 @@ class SamplerConfig:
 
     @classmethod
     def tiny(cls) -> "SamplerConfig":
-        return cls(steps=4, stagger=1, cfg_scale=2.0, window_blocks=6)
+        return cls(steps=4, stagger=1, cfg_scale=2.0, window_blocks=6, window_hop=2)
 
 
 @dataclass
