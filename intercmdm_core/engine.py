@@ -21,9 +21,9 @@ What it caches, and when a cached state may be reused (SPEC section 1, "When a c
   cached; with both people generated the observed stream's full self-attention reaches its own blocks
   in flight, so nothing is final there either.
 - A state whose reach touches the block just above the view (the view still grows) is reused only while
-  the view's top stays where it was; a move of the view's bottom `lo` (the sliding window) or a new
-  segment (new text) drops the cache, because every state above layer 0 attends down to `lo` and
-  cross-attends to the text. Inputs are checked: a clean block whose latents changed clears the cache.
+  the view's top stays where it was; a move of the view's bottom `lo` (the sliding window: once per
+  `window_hop` blocks, `sampler.view_bottom`) or a new segment (new text) drops the cache, because
+  every state above layer 0 attends down to `lo` and cross-attends to the text. Inputs are checked: a clean block whose latents changed clears the cache.
 - Captions per person (text [1, 2, L, d_text]): each person cross-attends to its own caption's keys,
   values and padding mask. Captions change only at segment boundaries, and each segment gets a fresh
   `CachedDenoiser`, so a change of either person's caption (or both) starts with an empty cache: the
@@ -41,7 +41,8 @@ otherwise); the tests hold it equal to the reference model.
 Memory: the cache only ever holds person-blocks inside the sampler's view, which the sampler bounds by
 `window_blocks` (25 blocks = 300 frames, the trained context) plus the blocks in flight, so it does not
 grow with the timeline (`engine.stats["cache_bytes_peak"]`). The stacked weights are a copy of the
-per-iteration transformer weights (Base: fp32 160 MiB, bf16 / fp16 80 MiB, int8 40 MiB).
+per-iteration transformer weights (Base: fp32 160 MiB, bf16 / fp16 80 MiB, int8 40 MiB); an fp32
+engine shares them with the model instead (built layer by layer, so the transient is one layer's).
 
 Options: `precision` is the format of the stacked matmul weights (norms, softmax, RoPE, modulations
 and the residual stream stay fp32): "fp32" (exact, default), "bf16" (bf16 matmuls with fp32

@@ -448,3 +448,23 @@ def test_fp32_engine_shares_its_weights_with_the_model(tmp_path):
     w = m2.layers[0].persons[0].q.weight
     assert not StreamEngine(m2, threads=1, share_weights=False).shares_weights
     assert m2.layers[0].persons[0].q.weight is w
+
+
+def test_fp32_engine_shares_layer_by_layer(monkeypatch):
+    """Each layer's model weights become views of its stacks before the next layer is stacked, so the
+    old weights are freed one layer at a time (the build's transient is one layer's weights; all at
+    once, 160 MiB for Base, it was the peak RSS of a generating process)."""
+    import intercmdm_core.engine as E
+    torch.manual_seed(2)
+    m = DSCausalDiT(DiTConfig(latent_dim=8, hidden=32, layers=3, heads=2, text_dim=16, freq_dim=32)).eval()
+    own = [lay.persons[0].q.weight.untyped_storage().data_ptr() for lay in m.layers]
+    shared_when_stacked, orig = [], E._stack_layer
+
+    def spy(layer, cdt):
+        shared_when_stacked.append([lay.persons[0].q.weight.untyped_storage().data_ptr() != own[i]
+                                    for i, lay in enumerate(m.layers)])
+        return orig(layer, cdt)
+
+    monkeypatch.setattr(E, "_stack_layer", spy)
+    StreamEngine(m, threads=1)
+    assert shared_when_stacked == [[i < n for i in range(3)] for n in range(3)]
