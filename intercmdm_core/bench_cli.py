@@ -2,6 +2,7 @@
 
     intercmdm bench [--preset base,demo] [--json] [--out FILE] [--threads auto|N] [--device cpu|cuda]
                     [--steps 20] [--quick] [--profile] [--no-bf16] [--no-int8] [--skip-scaling]
+                    [--window-hop H]
 
 For every preset (random weights; speed does not depend on their values): 20 steps, CFG on (the
 preset's scale), block size 3 (12 frames), the pyramid schedule with the preset's stagger and

@@ -236,16 +236,20 @@ class InterCMDMPipeline:
             if on_block is not None:
                 on_block(b * self.block_frames, chunks_j[-1])
 
+        # a take continues with the window it was started with (a state from before window_hop: the
+        # hard crop), so that Extend equals the take in one call whatever the config says now
+        hop = int(state.meta.get("window_hop", 1)) if state is not None else sc.window_hop
         st = state
         try:
             st = rollout(self.dit, self.encode_text, timeline, steps=steps, stagger=sc.stagger,
-                         cfg_scale=cfg_scale, window_blocks=sc.window_blocks, window_hop=sc.window_hop,
+                         cfg_scale=cfg_scale, window_blocks=sc.window_blocks, window_hop=hop,
                          seed=seed, shift=sc.shift,
                          mask=mask, delta=delta, reactor=reactor, state=state, observed=obs_latents,
                          observed_person=observed_person, model_id=self.model_id, denoiser_factory=engine,
                          on_block=block_cb, on_step=on_progress, should_cancel=should_cancel)
         finally:
             if st is not None:
+                st.meta["window_hop"] = hop
                 st.decoder_state = decoder.state_dict()
                 if cleaner is not None:
                     st.meta["cleanup"] = cleaner.state_dict()

@@ -312,5 +312,20 @@ def test_window_hop_in_the_config_and_through_generate(open_pipe):
         rest = open_pipe.generate(parse_timeline({"segments": segs[1:]}),
                                   state=RolloutState.from_bytes(first.state.to_bytes()), cleanup=False)
         assert np.abs(np.concatenate([first.joints, rest.joints], 1) - out[3].joints).max() < 1e-5
+        # a take continues with its own window whatever the config says now; a state from before the
+        # option (no window_hop in its meta) was made with the hard crop and continues with it
+        assert first.state.meta["window_hop"] == 3
+        sc.window_hop = 1
+        rest = open_pipe.generate(parse_timeline({"segments": segs[1:]}),
+                                  state=RolloutState.from_bytes(first.state.to_bytes()), cleanup=False)
+        assert np.abs(np.concatenate([first.joints, rest.joints], 1) - out[3].joints).max() < 1e-5
+        sc.window_hop = 1
+        first = open_pipe.generate(parse_timeline({"segments": segs[:1]}), seed=1, cleanup=False)
+        del first.state.meta["window_hop"]
+        sc.window_hop = 3
+        rest = open_pipe.generate(parse_timeline({"segments": segs[1:]}),
+                                  state=RolloutState.from_bytes(first.state.to_bytes()), cleanup=False)
+        assert rest.state.meta["window_hop"] == 1
+        assert np.abs(np.concatenate([first.joints, rest.joints], 1) - out[1].joints).max() < 1e-5
     finally:
         sc.window_hop = old
