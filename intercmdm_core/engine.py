@@ -21,9 +21,9 @@ What it caches, and when a cached state may be reused (SPEC section 1, "When a c
   cached; with both people generated the observed stream's full self-attention reaches its own blocks
   in flight, so nothing is final there either.
 - A state whose reach touches the block just above the view (the view still grows) is reused only while
-  the view's top stays where it was; a move of the view's bottom `lo` (the sliding window) or a new
-  segment (new text) drops the cache, because every state above layer 0 attends down to `lo` and
-  cross-attends to the text. Inputs are checked: a clean block whose latents changed clears the cache.
+  the view's top stays where it was; a move of the view's bottom `lo` (the sliding window: once per
+  `window_hop` blocks, `sampler.view_bottom`) or a new segment (new text) drops the cache, because
+  every state above layer 0 attends down to `lo` and cross-attends to the text. Inputs are checked: a clean block whose latents changed clears the cache.
 - Captions per person (text [1, 2, L, d_text]): each person cross-attends to its own caption's keys,
   values and padding mask. Captions change only at segment boundaries, and each segment gets a fresh
   `CachedDenoiser`, so a change of either person's caption (or both) starts with an empty cache: the
@@ -41,7 +41,8 @@ otherwise); the tests hold it equal to the reference model.
 Memory: the cache only ever holds person-blocks inside the sampler's view, which the sampler bounds by
 `window_blocks` (25 blocks = 300 frames, the trained context) plus the blocks in flight, so it does not
 grow with the timeline (`engine.stats["cache_bytes_peak"]`). The stacked weights are a copy of the
-per-iteration transformer weights (Base: fp32 160 MiB, bf16 / fp16 80 MiB, int8 40 MiB).
+per-iteration transformer weights (Base: fp32 160 MiB, bf16 / fp16 80 MiB, int8 40 MiB); an fp32
+engine shares them with the model instead (built layer by layer, so the transient is one layer's).
 
 Options: `precision` is the format of the stacked matmul weights (norms, softmax, RoPE, modulations
 and the residual stream stay fp32): "fp32" (exact, default), "bf16" (bf16 matmuls with fp32
@@ -144,18 +145,23 @@ class StreamEngine:
         # the batched bf16 matmul); fp32 / fp16: the stacked weights and one batched matmul for both
         # people; int8: one dynamic-quantized Linear per person (weights int8 per output channel)
         self.prepacked = bool(self.bf16 and self.device.type == "cpu" and _can_prepack())
+        # fp32 over an fp32 model: the model's matmul weights become views of the stacks (one copy)
+        share = precision == "fp32" and share_weights and model.layers[0].persons[0].q.weight.dtype == torch.float32
         with torch.no_grad():
-            stacks = [_stack_layer(layer, self.cdt) for layer in model.layers]
-            if self.prepacked:
-                stacks = [_prepack(W) for W in stacks]
-            elif precision == "int8":
-                stacks = [_quantize(W) for W in stacks]
-            # fp32 over an fp32 model: the model's matmul weights become views of the stacks (one copy)
-            share = precision == "fp32" and share_weights and model.layers[0].persons[0].q.weight.dtype == torch.float32
-            if share:
-                for layer, W in zip(model.layers, stacks):
+            stacks = []
+            for layer in model.layers:
+                # layer by layer, so that the model's old weights of a layer are freed before the next
+                # layer is stacked: the transient is one layer's weights (Base: 20 MiB), not all of
+                # them (160 MiB, which set the peak RSS of a generating process)
+                W = _stack_layer(layer, self.cdt)
+                if self.prepacked:
+                    W = _prepack(W)
+                elif precision == "int8":
+                    W = _quantize(W)
+                if share:
                     _share(layer, W)
-                _return_freed_memory()
+                    _return_freed_memory()
+                stacks.append(W)
             self.stack = [_views(W) for W in stacks]
         self.shares_weights = share
         self._levels: dict[float, int] = {}
