@@ -189,7 +189,7 @@ class PrecomputedText:
 
 def _text_encoder(cfg, quick: bool):
     """The preset's encoder (random-weight DistilBERT for Base, MiniLM for demo) or the random one."""
-    from .text import DistilBertEncoder, MiniLMEncoder, RandomTextEncoder
+    from .model.text import DistilBertEncoder, MiniLMEncoder, RandomTextEncoder
     if not quick:
         try:
             if cfg.text.kind == "distilbert":

@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from .masks import MASK_KINDS
+from .model.masks import MASK_KINDS
 
 _COMMANDS = {}
 

@@ -70,7 +70,7 @@ class DiTConfig:
 
 @dataclass
 class TextConfig:
-    """Which text encoder produces the word-level tokens (see `text.py`)."""
+    """Which text encoder produces the word-level tokens (see `model/text.py`)."""
     kind: str = "distilbert"      # distilbert | minilm | random
     max_tokens: int = 32
     model_path: str | None = None  # local folder for DistilBERT weights

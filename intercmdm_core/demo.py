@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from .cli import _positive_int, command
-from .masks import MASK_KINDS
+from .model.masks import MASK_KINDS
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_TIMELINE = REPO_ROOT / "presets" / "timelines" / "demo.json"

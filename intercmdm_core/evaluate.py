@@ -97,7 +97,7 @@ def load_vae_pipeline(checkpoint, device: str = "cpu"):
 
     from .checkpoint import load_checkpoint, load_module_state, model_id
     from .pipeline import InterCMDMPipeline
-    from .vae import TemporalVAE
+    from .model.vae import TemporalVAE
     config, tensors, extra, folder = load_checkpoint(checkpoint)
     vae = TemporalVAE(config.vae)
     load_module_state(vae, tensors, "vae", folder)
@@ -655,7 +655,7 @@ def _set_window_hop(pipe, hop) -> None:
 @_sub("long-horizon", "Pos Disc, B/NB ratio and skating: latent rollout vs naive vs composition")
 def cmd_long_horizon(argv):
     from .engine import PRECISIONS
-    from .masks import MASK_KINDS
+    from .model.masks import MASK_KINDS
     p = argparse.ArgumentParser(prog="intercmdm eval long-horizon",
                                 description="Long-horizon metrics (paper Table 3) per strategy.")
     p.add_argument("--timeline", required=True, help="timeline JSON with at least 2 segments")

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from .config import TrainConfig
-from .masks import MASK_KINDS, build_mask
+from .model.masks import MASK_KINDS, build_mask
 
 
 @dataclass

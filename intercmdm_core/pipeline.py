@@ -4,7 +4,7 @@
     motion = pipe.generate(load_timeline("presets/timelines/greeting.json"), seed=0)
     motion.save_npz("motion.npz")
 
-Model (`dit.py`, `vae.py`), sampler (`sampler.py`, `rollout.py`) and text encoder (`text.py`) are
+Model (`model/dit.py`, `model/vae.py`), sampler (`sampler.py`, `rollout.py`) and text encoder (`model/text.py`) are
 separate pieces; this file only wires them. The CLI, the worker and the Blender add-on all call
 `generate`, which streams every 12-frame block as soon as it is clean (`on_block`; the clean-up pass
 holds the last 4 frames of each block back until the next block is decoded).
@@ -22,12 +22,12 @@ from . import features as feat
 from .checkpoint import (CheckpointError, load_checkpoint, load_module_state, model_id, prefixed,
                          save_checkpoint)
 from .config import FPS, FRAMES_PER_LATENT, InterCMDMConfig
-from .dit import DSCausalDiT
+from .model.dit import DSCausalDiT
 from .rollout import RolloutState, rollout, segment_captions
 from .sampler import GenerationCancelled
-from .text import TextEncoder, build_text_encoder
+from .model.text import TextEncoder, build_text_encoder
 from .timeline import Timeline
-from .vae import TemporalVAE, pad_to_multiple
+from .model.vae import TemporalVAE, pad_to_multiple
 
 __all__ = ["InterCMDMPipeline", "Motion", "GenerationCancelled", "CheckpointError"]
 

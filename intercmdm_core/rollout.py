@@ -11,7 +11,7 @@ by `window_blocks` (the trained 300 frames); its bottom moves in hops of `window
 Captions per person: a segment with the shared `text` alone (the old form) is conditioned with text
 [1, L, d_text], exactly as before; a segment that sets `text1` or `text2` is conditioned with text
 [1, 2, L, d_text] (person p cross-attends to its own caption only,
-`dit.py`). Each distinct caption is encoded once per call (`text_condition`). Classifier-free guidance
+`model/dit.py`). Each distinct caption is encoded once per call (`text_condition`). Classifier-free guidance
 drops both people's captions in its unconditional branch (`sampler.uncond_text`).
 """
 from __future__ import annotations

@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from .config import FPS
-from .masks import MASK_KINDS, validate_mask_args
+from .model.masks import MASK_KINDS, validate_mask_args
 
 MAX_SECONDS = 600.0
 MAX_SEGMENTS = 1000

@@ -34,10 +34,10 @@ from .checkpoint import (CheckpointError, load_checkpoint, load_module_state, pr
                          save_checkpoint)
 from .cli import command, resolve_device
 from .config import FRAMES_PER_LATENT, InterCMDMConfig
-from .dit import DSCausalDiT
+from .model.dit import DSCausalDiT
 from .features import POS, mirror_features, turn_features
 from .flow import blockwise_fm_loss
-from .vae import FeatureNormalizer, TemporalVAE
+from .model.vae import FeatureNormalizer, TemporalVAE
 
 # ----------------------------------------------------------------------------- config overrides
 
@@ -490,7 +490,7 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
     """Train the DS-Causal-DiT on VAE latents of `examples`. Writes <out>/final (a full checkpoint)."""
     from tqdm import tqdm
 
-    from .text import build_text_encoder
+    from .model.text import build_text_encoder
     tc = cfg.train
     dd = Dist(device)
     torch.manual_seed(seed)

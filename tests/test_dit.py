@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from intercmdm_core.config import DiTConfig
-from intercmdm_core.dit import DSCausalDiT
-from intercmdm_core.masks import build_mask
+from intercmdm_core.model.dit import DSCausalDiT
+from intercmdm_core.model.masks import build_mask
 
 NB, BS = 5, 3
 T = NB * BS

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from intercmdm_core.config import DiTConfig, InterCMDMConfig
-from intercmdm_core.dit import DSCausalDiT
+from intercmdm_core.model.dit import DSCausalDiT
 from intercmdm_core.engine import StreamEngine, physical_cores
-from intercmdm_core.masks import build_mask
+from intercmdm_core.model.masks import build_mask
 from intercmdm_core.rollout import RolloutState, rollout
 from intercmdm_core.sampler import Denoiser, SegmentSpec, sample_segment, uncond_text
 from intercmdm_core.timeline import parse_timeline

@@ -13,7 +13,7 @@ from intercmdm_core.config import InterCMDMConfig
 from intercmdm_core.pipeline import InterCMDMPipeline
 from intercmdm_core.skeleton import JOINT_NAMES, PARENTS, REST_OFFSETS
 from intercmdm_core.timeline import Timeline, parse_timeline
-from intercmdm_core.vae import pad_to_multiple
+from intercmdm_core.model.vae import pad_to_multiple
 
 CMU_UNIT = 0.056444
 BONES = json.loads((Path(__file__).resolve().parents[1] / "presets" / "bone_maps" / "cmu_bvh.json")

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from intercmdm_core.config import DiTConfig, TrainConfig
-from intercmdm_core.dit import DSCausalDiT
+from intercmdm_core.model.dit import DSCausalDiT
 from intercmdm_core.flow import blockwise_fm_loss, noise_blocks, sample_mask_choice
 
 

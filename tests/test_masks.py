@@ -4,7 +4,7 @@ import itertools
 import pytest
 import torch
 
-from intercmdm_core.masks import MASK_KINDS, build_mask
+from intercmdm_core.model.masks import MASK_KINDS, build_mask
 
 
 def reference_allowed(kind, nb, bs, delta, reactor, one_way, pi, bi, ti, pj, bj, tj):

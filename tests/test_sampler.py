@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from intercmdm_core.config import DiTConfig, InterCMDMConfig
-from intercmdm_core.dit import DSCausalDiT
+from intercmdm_core.model.dit import DSCausalDiT
 from intercmdm_core.rollout import RolloutState, rollout
 from intercmdm_core.sampler import (Denoiser, SegmentSpec, block_noise, flow_schedule, sample_segment,
                                     uncond_text, view_bottom)

@@ -8,7 +8,7 @@ import torch.nn.functional as F
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from intercmdm_core.config import TextConfig
-from intercmdm_core.text import (DistilBertEncoder, MiniLMEncoder, RandomTextEncoder, TextEncoder,
+from intercmdm_core.model.text import (DistilBertEncoder, MiniLMEncoder, RandomTextEncoder, TextEncoder,
                                  build_text_encoder)
 
 CAPS = ["two people shake hands", "a pair shakes hands", "a person jumps high"]

@@ -11,7 +11,7 @@ import torch
 
 from intercmdm_core.checkpoint import load_checkpoint
 from intercmdm_core.config import InterCMDMConfig
-from intercmdm_core.text import RandomTextEncoder
+from intercmdm_core.model.text import RandomTextEncoder
 from intercmdm_core.features import turn_features
 from intercmdm_core.train import (Example, apply_overrides, draw_turns, lr_at, train_dit, train_vae,
                                   vae_feature_weights)
@@ -138,10 +138,10 @@ run(Path(sys.argv[2]))
 
 HELPER = r'''
 import json, numpy as np, torch
-from intercmdm_core.text import RandomTextEncoder
+from intercmdm_core.model.text import RandomTextEncoder
 from intercmdm_core.train import Example, train_dit, apply_overrides
 from intercmdm_core.config import InterCMDMConfig
-from intercmdm_core.vae import TemporalVAE
+from intercmdm_core.model.vae import TemporalVAE
 
 def run(out):
     cfg = apply_overrides(InterCMDMConfig.preset("tiny"), ["train.batch_size=8", "train.seq_frames=48"])

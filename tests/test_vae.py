@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from intercmdm_core.config import FEATURE_DIM, VAEConfig
-from intercmdm_core.vae import (CausalConv1d, FeatureNormalizer, StreamingDecoder, TemporalVAE,
+from intercmdm_core.model.vae import (CausalConv1d, FeatureNormalizer, StreamingDecoder, TemporalVAE,
                                 pad_to_multiple)
 
 torch.set_num_threads(1)
@@ -345,7 +345,7 @@ def test_velocity_term_charges_jitter_not_a_constant_offset():
     times the squared size for an error that flips sign every frame; it is part of `loss`."""
     import torch as _t
     from intercmdm_core.config import VAEConfig as _C
-    from intercmdm_core.vae import TemporalVAE as _V
+    from intercmdm_core.model.vae import TemporalVAE as _V
     vae = _V(_C.tiny())
     x = _t.zeros(2, 8, 262)
     mu = logvar = _t.zeros(2, 2, 16)
@@ -366,7 +366,7 @@ def test_body_terms_measure_bone_stretch_and_jitter_in_cm2():
     from intercmdm_core.config import VAEConfig as _C
     from intercmdm_core.features import encode
     from intercmdm_core.skeleton import REST_OFFSETS, PARENTS
-    from intercmdm_core.vae import TemporalVAE as _V
+    from intercmdm_core.model.vae import TemporalVAE as _V
     vae = _V(_C(width=16, latent_dim=8))
     rest = np.zeros((22, 3))
     for k in range(1, 22):

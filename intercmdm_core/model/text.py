@@ -44,7 +44,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from .config import TextConfig
+from ..config import TextConfig
 
 DISTILBERT_HUB_NAME = "distilbert-base-uncased"
 

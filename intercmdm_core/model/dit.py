@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .config import DiTConfig
+from ..config import DiTConfig
 
 
 class RMSNorm(nn.Module):
