@@ -333,22 +333,24 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
         seqs = list(seqs) + [mirror_features(s).astype(np.float32) for s in seqs]
     vae = TemporalVAE(cfg.vae)
     augment = tc.vae_turn_aug or tc.vae_shift_aug > 0
-    if augment:   # statistics of the data as the VAE sees it: 8 random turns/moves of every sequence
-        gfit = torch.Generator().manual_seed(seed + 1)
-        fit_seqs = []
-        for s in seqs:
-            yaw, shift = draw_turns(8, tc, gfit)
-            fit_seqs += [turn_features(s, float(yaw[k]), shift[k].numpy()) for k in range(8)]
-    else:
-        fit_seqs = seqs
-    vae.set_normalizer(FeatureNormalizer.fit(fit_seqs, root_relative=cfg.vae.root_relative))
-    x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)
     init_extra = {}
-    if init:   # start from another VAE checkpoint's weights (fine-tuning); the optimizer starts fresh
+    if init:   # start from another VAE checkpoint's weights, its normaliser included (fine-tuning); the
+        # optimizer starts fresh
         _, itensors, init_extra, ifolder = load_checkpoint(init)
         load_module_state(vae, itensors, "vae", ifolder)
     elif tc.vae_decoder_only:
         raise ValueError("train.vae_decoder_only: needs --init, the VAE whose encoder (and latents) to keep")
+    else:
+        if augment:   # statistics of the data as the VAE sees it: 8 random turns/moves of every sequence
+            gfit = torch.Generator().manual_seed(seed + 1)
+            fit_seqs = []
+            for s in seqs:
+                yaw, shift = draw_turns(8, tc, gfit)
+                fit_seqs += [turn_features(s, float(yaw[k]), shift[k].numpy()) for k in range(8)]
+        else:
+            fit_seqs = seqs
+        vae.set_normalizer(FeatureNormalizer.fit(fit_seqs, root_relative=cfg.vae.root_relative))
+    x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)
     for name in ("vae_bone_weight", "vae_acc_weight", "vae_latent_noise"):
         if getattr(tc, name) < 0:
             raise ValueError(f"train.{name} must not be negative")

@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import FRAMES_PER_LATENT, VAEConfig
+from ..skeleton import PARENTS
 
 __all__ = [
     "CausalConv1d", "CausalResDown", "CausalResUp", "CausalStack", "TemporalVAE",
@@ -498,7 +499,6 @@ class TemporalVAE(nn.Module):
         """
         if x.shape[-1] != 262:
             raise ValueError(f"TemporalVAE.body_terms: needs the 262-d features, got {x.shape[-1]}")
-        from ..skeleton import PARENTS
         par = list(PARENTS[1:])
         n = self.normalizer
         px = n.denormalize(x)[..., :66].reshape(*x.shape[:-1], 22, 3) * 100.0       # cm
