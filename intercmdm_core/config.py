@@ -26,6 +26,10 @@ class VAEConfig:
     downsample: int = 4           # two stride-2 stages
     kl_weight: float = 1e-4       # lambda_KL (lambda_rec = 1)
     root_relative: bool = False   # normalise joints 1..21 relative to the root (docs/DESIGN.md, VAE)
+    # > 0: the decoder's joints keep fixed bone lengths (docs/DESIGN.md, VAE, "Rigid bones"): each bone
+    # keeps its decoded direction, at the mean length decoded over the take's first rigid_latents
+    # latent steps (4 frames each). 0: every joint's decoded position as it is (v1-v3 checkpoints).
+    rigid_latents: int = 0
 
     @classmethod
     def base(cls) -> "VAEConfig":

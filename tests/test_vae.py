@@ -399,3 +399,52 @@ def test_body_terms_measure_bone_stretch_and_jitter_in_cm2():
     assert float(t["bone"]) >= (0.1 * thigh) ** 2 / 21 - 1e-3
     with pytest.raises(ValueError, match="262"):
         _V(_C(width=8, latent_dim=4, in_dim=10)).body_terms(_t.zeros(1, 8, 10), _t.zeros(1, 8, 10))
+
+
+# ---------------------------------------------------------------------------------------------- rigid bones
+def _bone_lengths(vae, y):
+    from intercmdm_core.skeleton import PARENTS
+    pos = vae.normalizer.denormalize(y)[..., :66].reshape(*y.shape[:-1], 22, 3)
+    return (pos[..., 1:, :] - pos[..., list(PARENTS[1:]), :]).norm(dim=-1)
+
+
+@pytest.mark.parametrize("rigid", [1, 3])
+def test_rigid_bones_fixes_lengths_and_streams_exactly(rigid):
+    vae = _randomized(21, config=VAEConfig(width=32, latent_dim=16, rigid_latents=rigid))
+    plain = _randomized(21, config=VAEConfig.tiny())         # same weights, no rigid stage
+    z = torch.randn(2, 2, sum(CHUNKS), 16, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        full = vae.decode(z)
+        raw = plain.decode(z)
+        streamed = _stream_all(vae.streaming_decoder((2, 2)), z, CHUNKS)
+    assert (streamed - full).abs().max().item() <= 1e-12
+    lens, raw_lens = _bone_lengths(vae, full), _bone_lengths(plain, raw)
+    fixed = lens[..., 4 * rigid:, :]
+    assert (fixed - fixed[..., :1, :]).abs().max().item() <= 1e-9          # constant from latent R on
+    assert (raw_lens[..., 4 * rigid:, :].std(-2) > 1e-3).all()             # the raw decoder's are not
+    # the fixed lengths are the mean over the first R latents' frames of the raw decoded lengths
+    assert torch.allclose(fixed[..., 0, :], raw_lens[..., :4 * rigid, :].mean(-2), atol=1e-9)
+    # directions and the root are the decoder's own; the other features are untouched
+    from intercmdm_core.skeleton import PARENTS
+    def dirs(v, y):
+        pos = v.normalizer.denormalize(y)[..., :66].reshape(*y.shape[:-1], 22, 3)
+        d = pos[..., 1:, :] - pos[..., list(PARENTS[1:]), :]
+        return d / d.norm(dim=-1, keepdim=True), pos[..., 0, :]
+    (d1, r1), (d2, r2) = dirs(vae, full), dirs(plain, raw)
+    assert (d1 - d2).abs().max().item() <= 1e-9 and (r1 - r2).abs().max().item() <= 1e-9
+    assert (full[..., 66:] - raw[..., 66:]).abs().max().item() <= 1e-9
+    # resume from a saved state in the middle of the first R latents
+    with torch.no_grad():
+        dec = vae.streaming_decoder((2, 2))
+        a = dec.push(z[..., :1, :])
+        again = vae.streaming_decoder((2, 2))
+        again.load_state_dict(dec.state_dict())
+        b = again.push(z[..., 1:, :])
+    assert (torch.cat([a, b], -2) - full).abs().max().item() <= 1e-12
+
+
+def test_rigid_bones_config_is_checked():
+    with pytest.raises(ValueError, match="rigid_latents"):
+        TemporalVAE(VAEConfig(width=32, latent_dim=16, rigid_latents=-1))
+    with pytest.raises(ValueError, match="262"):
+        TemporalVAE(VAEConfig(in_dim=10, width=32, latent_dim=16, rigid_latents=1))

@@ -332,6 +332,10 @@ class TemporalVAE(nn.Module):
         for name in ("in_dim", "latent_dim", "width"):
             if getattr(c, name) < 1:
                 raise ValueError(f"TemporalVAE: config.{name} must be positive")
+        if c.rigid_latents < 0:
+            raise ValueError(f"TemporalVAE: config.rigid_latents={c.rigid_latents} must be >= 0")
+        if c.rigid_latents and c.in_dim != 262:
+            raise ValueError("TemporalVAE: config.rigid_latents needs the 262-d feature layout")
         self.config = c
         w, k, d, dz = c.width, c.kernel_size, c.in_dim, c.latent_dim
         relu = nn.ReLU
@@ -395,11 +399,58 @@ class TemporalVAE(nn.Module):
         return mu.reshape(*lead, -1, self.latent_dim), logvar.reshape(*lead, -1, self.latent_dim)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
-        """Latents `[..., T', d_z]` -> normalised features `[..., 4 T', D]`."""
+        """Latents `[..., T', d_z]` -> normalised features `[..., 4 T', D]` (with `rigid_latents`, joints
+        on fixed bone lengths: see `rigid_bones`)."""
         h, lead = self._flatten(z, self.latent_dim, "decode")
         if h.shape[-1] == 0:
             raise ValueError("TemporalVAE.decode: z has no latent steps")
-        return self.decoder(h).transpose(1, 2).reshape(*lead, -1, self.in_dim)
+        y, _ = self.rigid_bones(self.decoder(h).transpose(1, 2))
+        return y.reshape(*lead, -1, self.in_dim)
+
+    def rigid_bones(self, y: torch.Tensor, lengths_sum: torch.Tensor | None = None, first_latent: int = 0
+                    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The decoder's last stage when `config.rigid_latents = R > 0`: the 22 joints of normalised
+        features `y [N, T, D]` (T a multiple of 4) move onto fixed bone lengths; everything else is
+        unchanged. With `R = 0` it returns `y` as it is.
+
+        - Lengths: bone `k` (joint `k` to its parent) gets the mean of its decoded lengths over the
+          frames of latent steps `0 .. min(i, R - 1)` for a frame of latent step `i`. So a take's body is
+          fixed from its `R`-th latent step (frame `4 R`) on, and every frame depends only on latent
+          steps up to its own: the decoder stays causal and streams exactly.
+        - Directions: the decoded ones. Walking the tree from the root, joint `k` is placed at its
+          parent's new position plus its length along the decoded direction parent -> `k`.
+        - `lengths_sum [N, 21]` (metres, summed over frames) and `first_latent` carry the state between
+          calls for streaming (`StreamingDecoder`); returns `(y_rigid, lengths_sum)`.
+        """
+        r = self.config.rigid_latents
+        if r <= 0:
+            return y, lengths_sum
+        n, t = y.shape[0], y.shape[1]
+        f = self.normalizer.denormalize(y)
+        pos = f[..., :66].reshape(n, t, 22, 3)
+        par = list(PARENTS[1:])
+        if lengths_sum is None:
+            lengths_sum = pos.new_zeros(n, 21)
+        rows = []
+        steps = t // FRAMES_PER_LATENT
+        fresh = max(0, min(steps, r - first_latent))      # latent steps that still add to the lengths
+        if fresh:
+            lens = (pos[:, :4 * fresh, 1:] - pos[:, :4 * fresh, par]).norm(dim=-1)       # [N, 4 fresh, 21]
+            for i in range(fresh):
+                lengths_sum = lengths_sum + lens[:, 4 * i:4 * i + 4].sum(1)
+                done = FRAMES_PER_LATENT * (first_latent + i + 1)
+                rows.append((lengths_sum / done)[:, None].expand(n, FRAMES_PER_LATENT, 21))
+        if t > 4 * fresh:
+            rows.append((lengths_sum / (FRAMES_PER_LATENT * r))[:, None].expand(n, t - 4 * fresh, 21))
+        length = torch.cat(rows, dim=1)                                                  # [N, T, 21]
+        out = [pos[:, :, 0]]
+        for k in range(1, 22):
+            p = PARENTS[k]
+            d = pos[:, :, k] - pos[:, :, p]
+            d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+            out.append(out[p] + length[:, :, k - 1, None] * d)
+        f = torch.cat([torch.stack(out, dim=2).reshape(n, t, 66), f[..., 66:]], dim=-1)
+        return self.normalizer.normalize(f), lengths_sum
 
     @staticmethod
     def reparameterize(mu: torch.Tensor, logvar: torch.Tensor, generator: torch.Generator | None = None):
@@ -608,8 +659,17 @@ class StreamingDecoder(_Streamer):
     def __init__(self, vae: TemporalVAE, batch=1, device=None, dtype=None):
         super().__init__(vae, vae.decoder, batch, vae.latent_dim, device, dtype)
 
+    def reset(self) -> None:
+        super().reset()
+        if self.vae.config.rigid_latents:   # the bone lengths summed so far (TemporalVAE.rigid_bones)
+            self._state["rigid_lengths_sum"] = torch.zeros(self.n, 21, device=self.device, dtype=self.dtype)
+
     def push(self, z: torch.Tensor) -> torch.Tensor:
+        first = self.steps
         y = self._run(z, 1)
+        if self.vae.config.rigid_latents:
+            y, s = self.vae.rigid_bones(y, self._state["rigid_lengths_sum"], first)
+            self._state["rigid_lengths_sum"] = s.detach()
         return y.reshape(*self.lead, -1, self.vae.in_dim)
 
     @property
