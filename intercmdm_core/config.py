@@ -129,6 +129,10 @@ class TrainConfig:
     delta_max: int = 30
     swap_prob: float = 0.5
     own_caption_prob: float = 0.5  # examples with per-person captions: share of steps that use them
+    # DiT: weight of the torso-intrusion term (train.torso_intrusion; docs/DESIGN.md, "Training"): the
+    # clean latents the DiT's prediction implies are decoded, and a joint may come no closer to the
+    # other's torso joints than it does in the decoded truth (nor than 0.10 m). 0: the paper's loss.
+    intrusion_weight: float = 0.0
     seq_frames: int = 300          # clip or pad (InterHuman 300, Inter-X 156)
     lr: float = 1e-4
     batch_size: int = 64

@@ -106,6 +106,8 @@ def blockwise_fm_loss(model, z0: torch.Tensor, text: torch.Tensor, text_mask: to
     zt, target = noise_blocks(z0, levels, bs, noise)
     text_mask = text_mask & ~drop.view(-1, *([1] * (text_mask.dim() - 1)))
     pred = model(zt, levels, text, text_mask, mask)
+    if return_info:   # what an extra term on the prediction needs (train.torso_intrusion)
+        rand = {**rand, "z0": z0, "zt": zt, "pred": pred, "levels_used": levels}
     err = (pred - target).pow(2).mean(-1)          # [b, 2, T']
     if token_mask is not None:
         # token masks are per example and shared by both people, so the swap leaves them valid

@@ -38,6 +38,7 @@ from .model.dit import DSCausalDiT
 from .features import POS, mirror_features, turn_features
 from .flow import blockwise_fm_loss
 from .model.vae import FeatureNormalizer, TemporalVAE
+from .motion.bodies import TORSO_JOINTS, TORSO_NEAR_M
 
 # ----------------------------------------------------------------------------- config overrides
 
@@ -483,6 +484,46 @@ def encode_examples(vae: TemporalVAE, examples: list[Example], scale: float, seq
     return torch.stack(lats), torch.stack(masks), caps, kinds, meta
 
 
+def torso_intrusion(vae: TemporalVAE, info: dict, scale: float, block_size: int,
+                    token_mask: torch.Tensor | None = None, near: float = TORSO_NEAR_M) -> torch.Tensor:
+    """The torso-intrusion term of a training step (`train.intrusion_weight`), in cm².
+
+    From `blockwise_fm_loss(..., return_info=True)`'s `info`: the clean latents the prediction implies,
+    `z0_hat = z_t - t * v_hat` (per block level t), and the true `z0` are decoded by the (frozen) VAE
+    into both people's joints, which share one canonical frame. For every joint j of one person and
+    every torso joint k (0, 3, 6, 9, 12) of the other, with distances `d_hat` and `d` (truth):
+    `relu(min(d, near) - d_hat)²`, summed over j, k and both people, averaged over real frames with
+    weight `(1 - t)²`. So a joint may come no closer to the other's torso than it does in the truth,
+    nor than `near` (0.10 m, the `joint_in_torso` statistic); the truth itself costs nothing, and
+    nearly-clean predictions, whose decoded bodies are sharp, count most. Gradients reach the DiT only
+    (the VAE's weights are not trained here).
+    """
+    z0, zt, pred, lv = info["z0"], info["zt"], info["pred"], info["levels_used"]
+    if lv.dim() == 2:
+        lv = lv[:, None, :].expand(-1, 2, -1)
+    t = lv.repeat_interleave(block_size, dim=2)[..., None]               # [b, 2, T', 1]
+    z_hat = zt - t * pred
+    b, _, tl, _ = z0.shape
+    frames = FRAMES_PER_LATENT * tl
+
+    def joints(z):
+        f = vae.normalizer.denormalize(vae.decode(z * scale))           # [b, 2, F, 262]
+        return f[..., POS].reshape(b, 2, frames, 22, 3)
+    jh = joints(z_hat)
+    with torch.no_grad():
+        jr = joints(z0)
+    tj = list(TORSO_JOINTS)
+    total = jh.new_zeros(b, frames)
+    for p in (0, 1):
+        dh = ((jh[:, p, :, :, None] - jh[:, 1 - p, :, None, tj]).pow(2).sum(-1) + 1e-8).sqrt()   # [b, F, 22, 5]
+        dr = (jr[:, p, :, :, None] - jr[:, 1 - p, :, None, tj]).norm(dim=-1)
+        total = total + (100.0 * (dr.clamp(max=near) - dh).clamp_min(0)).pow(2).sum((-1, -2))
+    w = (1 - lv[:, 0]).pow(2).repeat_interleave(block_size * FRAMES_PER_LATENT, dim=1)      # [b, F]
+    if token_mask is not None:
+        w = w * token_mask.to(w.dtype).repeat_interleave(FRAMES_PER_LATENT, dim=1)
+    return (total * w).sum() / w.sum().clamp_min(1e-6)
+
+
 def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example], out: Path, *, steps: int,
               device: str = "cpu", seed: int = 0, resume: bool = False, ckpt_every: int = 500,
               log_every: int = 10, progress: bool = True, yaws: int = 1, mirror: bool = False,
@@ -503,8 +544,10 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         vae = TemporalVAE(cfg.vae)
         load_module_state(vae, vtensors, "vae", vfolder)
         scale = float(vextra.get("latent_scale", 1.0))
-    vae = vae.to(device).eval()
+    vae = vae.to(device).eval().requires_grad_(False)
     scale = 1.0 if scale is None else scale
+    if tc.intrusion_weight < 0:
+        raise ValueError(f"train.intrusion_weight must not be negative, got {tc.intrusion_weight}")
     lat, tmask, caps, kinds, meta = encode_examples(vae, examples, scale, tc.seq_frames, cfg.block_frames,
                                                     device, yaws=yaws, mirror=mirror, seed=seed)
     enc = text_encoder or build_text_encoder(cfg.text)
@@ -561,14 +604,18 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         ci = torch.where(per_person[sl, None], own_index[idx], cap_index[idx][:, None].expand(-1, 2))
         for g in opt.param_groups:
             g["lr"] = lr_at(step, steps, tc.lr, tc.lr_milestones, warmup=min(200, steps // 10))
-        total, count = blockwise_fm_loss(model, z0,
-                                         tok[ci].to(device), tmk[ci].to(device), gen, tc,
-                                         cond_dropout=cfg.dit.cond_dropout, token_mask=tmask[idx].to(device),
-                                         forced_kind="independent" if use_indep else None,
-                                         global_batch=batch, rank_slice=sl, reduction="sum",
-                                         ordered=ordered[idx].to(device))
+        (total, count), info = blockwise_fm_loss(model, z0,
+                                                 tok[ci].to(device), tmk[ci].to(device), gen, tc,
+                                                 cond_dropout=cfg.dit.cond_dropout, token_mask=tmask[idx].to(device),
+                                                 forced_kind="independent" if use_indep else None,
+                                                 global_batch=batch, rank_slice=sl, reduction="sum",
+                                                 ordered=ordered[idx].to(device), return_info=True)
         n_all = dd.all_sum(count.detach())
         loss = total * dd.world / n_all
+        intrusion = None
+        if tc.intrusion_weight > 0:
+            intrusion = torso_intrusion(vae, info, scale, cfg.dit.block_size, tmask[idx].to(device))
+            loss = loss + tc.intrusion_weight * intrusion
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(dit.parameters(), tc.grad_clip)
@@ -576,6 +623,8 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         step += 1
         mean = float(dd.all_sum(total.detach()) / n_all)
         last = {"loss": mean}
+        if intrusion is not None:
+            last["intrusion"] = float(intrusion.detach())
         bar.set_postfix(loss=f"{mean:.4f}")
         bar.update(1)
         if step % log_every == 0 or step == steps:

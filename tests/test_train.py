@@ -216,3 +216,72 @@ def test_decoder_only_fine_tuning_keeps_the_encoder_and_its_latents(tmp_path):
     train_vae(apply_overrides(tiny_cfg(), ["vae.width=24"]), seqs, other, steps=1, progress=False, mirror=False)
     with pytest.raises(CheckpointError, match="config differs"):
         replace_weights(base / "final", other / "final", "vae", tmp_path / "bad")
+
+
+class _PositionsVAE:
+    """A stand-in VAE for `torso_intrusion`: a latent step holds one person's 66 joint coordinates,
+    which the 'decoder' repeats over its 4 frames (the identity normaliser)."""
+
+    class _Norm:
+        @staticmethod
+        def denormalize(x):
+            return x
+
+    normalizer = _Norm()
+
+    @staticmethod
+    def decode(z):
+        f = z.repeat_interleave(4, dim=-2)
+        return torch.cat([f, f.new_zeros(*f.shape[:-1], 262 - 66)], dim=-1)
+
+
+def _bodies(gap_x, t_latents=3):
+    """Two 'bodies' of 22 joints on a vertical line (y = 0.05 k), person 2 at x = gap_x: [1, 2, T', 66]."""
+    j = torch.zeros(2, 22, 3, dtype=torch.float64)
+    j[:, :, 1] = torch.arange(22) * 0.05
+    j[1, :, 0] = gap_x
+    return j.reshape(1, 2, 1, 66).expand(1, 2, t_latents, 66).clone()
+
+
+def test_torso_intrusion_costs_only_what_comes_closer_than_the_truth():
+    from intercmdm_core.train import torso_intrusion
+    vae = _PositionsVAE()
+    z0 = _bodies(1.0)                                      # truth: 1 m apart
+
+    def term(z_hat, level=0.0, mask=None, truth=z0):
+        pred = torch.zeros_like(z_hat, requires_grad=True)
+        info = {"z0": truth, "zt": z_hat, "pred": pred, "levels_used": torch.full((1, 1), level, dtype=z_hat.dtype)}
+        return torso_intrusion(vae, info, 1.0, 3, mask), pred
+    assert term(z0.clone())[0].item() == 0.0                      # the truth costs nothing
+    assert term(_bodies(0.5))[0].item() == 0.0                    # closer, but not within 0.10 m
+    inside, pred = term(_bodies(0.04))                            # 4 cm apart: every torso joint is hit
+    assert inside.item() > 0
+    inside.backward()
+    assert pred.grad.abs().sum() == 0                             # t = 0: z_hat does not depend on pred
+    # at level t the prediction moves z_hat = z_t - t v: the gradient reaches it, weighted (1 - t)^2
+    half, pred = term(_bodies(0.04), level=0.5)
+    half.backward()
+    assert pred.grad.abs().sum() > 0
+    # the truth may be close itself (salsa): then only coming closer than it costs
+    close = _bodies(0.04)
+    assert term(close.clone(), truth=close)[0].item() == 0.0
+    assert term(_bodies(0.02), truth=close)[0].item() > 0
+    # padded frames do not count
+    none = torch.zeros(1, 3, dtype=torch.bool)
+    assert term(_bodies(0.04), mask=none)[0].item() == 0.0
+
+
+def test_dit_training_with_the_intrusion_term(tmp_path):
+    """train.intrusion_weight > 0: the term is logged and the run trains; a negative weight is refused."""
+    pairs = synthetic_features(4, frames=48)
+    exs = [Example(f, "two people") for f in pairs]
+    out = tmp_path / "dit"
+    vae_out = tmp_path / "vae"
+    train_vae(tiny_cfg(), [p for f in pairs for p in f], vae_out, steps=2, progress=False, mirror=False)
+    train_dit(tiny_cfg(intrusion_weight=0.1), str(vae_out / "final"), exs, out, steps=3, log_every=1,
+              progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))
+    log = read_log(out)
+    assert all("intrusion" in r and np.isfinite(r["intrusion"]) for r in log)
+    with pytest.raises(ValueError, match="intrusion_weight"):
+        train_dit(tiny_cfg(intrusion_weight=-1.0), str(vae_out / "final"), exs, tmp_path / "bad", steps=1,
+                  progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))
