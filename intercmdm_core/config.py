@@ -133,6 +133,7 @@ class TrainConfig:
     # clean latents the DiT's prediction implies are decoded, and a joint may come no closer to the
     # other's torso joints than it does in the decoded truth (nor than 0.10 m). 0: the paper's loss.
     intrusion_weight: float = 0.0
+    intrusion_max_level: float = 1.0  # the term weighs (1 - t / this)^2 per block, 0 above this noise level
     seq_frames: int = 300          # clip or pad (InterHuman 300, Inter-X 156)
     lr: float = 1e-4
     batch_size: int = 64

@@ -485,7 +485,8 @@ def encode_examples(vae: TemporalVAE, examples: list[Example], scale: float, seq
 
 
 def torso_intrusion(vae: TemporalVAE, info: dict, scale: float, block_size: int,
-                    token_mask: torch.Tensor | None = None, near: float = TORSO_NEAR_M) -> torch.Tensor:
+                    token_mask: torch.Tensor | None = None, near: float = TORSO_NEAR_M,
+                    max_level: float = 1.0) -> torch.Tensor:
     """The torso-intrusion term of a training step (`train.intrusion_weight`), in cm².
 
     From `blockwise_fm_loss(..., return_info=True)`'s `info`: the clean latents the prediction implies,
@@ -493,10 +494,12 @@ def torso_intrusion(vae: TemporalVAE, info: dict, scale: float, block_size: int,
     into both people's joints, which share one canonical frame. For every joint j of one person and
     every torso joint k (0, 3, 6, 9, 12) of the other, with distances `d_hat` and `d` (truth):
     `relu(min(d, near) - d_hat)²`, summed over j, k and both people, averaged over real frames with
-    weight `(1 - t)²`. So a joint may come no closer to the other's torso than it does in the truth,
-    nor than `near` (0.10 m, the `joint_in_torso` statistic); the truth itself costs nothing, and
-    nearly-clean predictions, whose decoded bodies are sharp, count most. Gradients reach the DiT only
-    (the VAE's weights are not trained here).
+    weight `(1 - t / max_level)²` (0 above `max_level`). So a joint may come no closer to the other's
+    torso than it does in the truth, nor than `near` (0.10 m, the `joint_in_torso` statistic); the truth
+    itself costs nothing, and nearly-clean predictions, whose decoded bodies are sharp, count most (at
+    high noise the prediction is a blurred mean of where the other may be, which the term must not push
+    around: with `max_level` 1 and weight 0.1 the velocity loss rose from 0.25 to 0.35 in 200 steps).
+    Gradients reach the DiT only (the VAE's weights are not trained here).
     """
     z0, zt, pred, lv = info["z0"], info["zt"], info["pred"], info["levels_used"]
     if lv.dim() == 2:
@@ -518,7 +521,7 @@ def torso_intrusion(vae: TemporalVAE, info: dict, scale: float, block_size: int,
         dh = ((jh[:, p, :, :, None] - jh[:, 1 - p, :, None, tj]).pow(2).sum(-1) + 1e-8).sqrt()   # [b, F, 22, 5]
         dr = (jr[:, p, :, :, None] - jr[:, 1 - p, :, None, tj]).norm(dim=-1)
         total = total + (100.0 * (dr.clamp(max=near) - dh).clamp_min(0)).pow(2).sum((-1, -2))
-    w = (1 - lv[:, 0]).pow(2).repeat_interleave(block_size * FRAMES_PER_LATENT, dim=1)      # [b, F]
+    w = (1 - lv[:, 0] / max_level).clamp_min(0).pow(2).repeat_interleave(block_size * FRAMES_PER_LATENT, dim=1)
     if token_mask is not None:
         w = w * token_mask.to(w.dtype).repeat_interleave(FRAMES_PER_LATENT, dim=1)
     return (total * w).sum() / w.sum().clamp_min(1e-6)
@@ -548,6 +551,8 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
     scale = 1.0 if scale is None else scale
     if tc.intrusion_weight < 0:
         raise ValueError(f"train.intrusion_weight must not be negative, got {tc.intrusion_weight}")
+    if not 0 < tc.intrusion_max_level <= 1:
+        raise ValueError(f"train.intrusion_max_level must be in (0, 1], got {tc.intrusion_max_level}")
     lat, tmask, caps, kinds, meta = encode_examples(vae, examples, scale, tc.seq_frames, cfg.block_frames,
                                                     device, yaws=yaws, mirror=mirror, seed=seed)
     enc = text_encoder or build_text_encoder(cfg.text)
@@ -614,7 +619,8 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         loss = total * dd.world / n_all
         intrusion = None
         if tc.intrusion_weight > 0:
-            intrusion = torso_intrusion(vae, info, scale, cfg.dit.block_size, tmask[idx].to(device))
+            intrusion = torso_intrusion(vae, info, scale, cfg.dit.block_size, tmask[idx].to(device),
+                                        max_level=tc.intrusion_max_level)
             loss = loss + tc.intrusion_weight * intrusion
         opt.zero_grad(set_to_none=True)
         loss.backward()
