@@ -66,17 +66,9 @@ else
 fi
 rm -rf intercmdm_core/checkpoints/demo.new
 mkdir -p intercmdm_core/checkpoints/demo.new
-# the checkpoint carries the clean-up pass's settings of today's code, not those of the training runs
-$PY - "$FINAL" intercmdm_core/checkpoints/demo.new <<'PYEOF'
-import dataclasses, json, sys
-from safetensors.torch import load_file
-from intercmdm_core.checkpoint import save_checkpoint
-from intercmdm_core.config import CleanupConfig, InterCMDMConfig
-src, dst = sys.argv[1], sys.argv[2]
-d = json.load(open(f"{src}/config.json"))
-d["config"]["cleanup"] = dataclasses.asdict(CleanupConfig())
-save_checkpoint(dst, InterCMDMConfig.from_dict(d["config"]), load_file(f"{src}/model.safetensors"), d["extra"])
-PYEOF
+# $FINAL already carries the clean-up pass's settings of today's code (v4_base was written with them
+# above, and train-dit saves the config it ran with)
+cp "$FINAL/config.json" "$FINAL/model.safetensors" intercmdm_core/checkpoints/demo.new/
 [ -f intercmdm_core/checkpoints/demo/MODEL_CARD.md ] && cp intercmdm_core/checkpoints/demo/MODEL_CARD.md intercmdm_core/checkpoints/demo.new/
 rm -rf intercmdm_core/checkpoints/demo && mv intercmdm_core/checkpoints/demo.new intercmdm_core/checkpoints/demo
 echo "demo checkpoint written to intercmdm_core/checkpoints/demo"

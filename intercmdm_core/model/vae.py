@@ -288,6 +288,11 @@ class FeatureNormalizer(nn.Module):
 # VAE
 # --------------------------------------------------------------------------------------------------
 
+def _bone_lengths(pos: torch.Tensor) -> torch.Tensor:
+    """Joints `[..., 22, 3]` -> the 21 bone lengths (joint k to its parent, k = 1..21) `[..., 21]`."""
+    return (pos[..., 1:, :] - pos[..., list(PARENTS[1:]), :]).norm(dim=-1)
+
+
 def pad_to_multiple(x: torch.Tensor, multiple: int = FRAMES_PER_LATENT) -> tuple[torch.Tensor, int]:
     """Pad `x [..., T, D]` at the end by repeating its last frame up to a multiple of `multiple`.
 
@@ -428,14 +433,13 @@ class TemporalVAE(nn.Module):
         n, t = y.shape[0], y.shape[1]
         f = self.normalizer.denormalize(y)
         pos = f[..., :66].reshape(n, t, 22, 3)
-        par = list(PARENTS[1:])
         if lengths_sum is None:
             lengths_sum = pos.new_zeros(n, 21)
         rows = []
         steps = t // FRAMES_PER_LATENT
         fresh = max(0, min(steps, r - first_latent))      # latent steps that still add to the lengths
         if fresh:
-            lens = (pos[:, :4 * fresh, 1:] - pos[:, :4 * fresh, par]).norm(dim=-1)       # [N, 4 fresh, 21]
+            lens = _bone_lengths(pos[:, :4 * fresh])                                     # [N, 4 fresh, 21]
             for i in range(fresh):
                 lengths_sum = lengths_sum + lens[:, 4 * i:4 * i + 4].sum(1)
                 done = FRAMES_PER_LATENT * (first_latent + i + 1)
@@ -550,13 +554,10 @@ class TemporalVAE(nn.Module):
         """
         if x.shape[-1] != 262:
             raise ValueError(f"TemporalVAE.body_terms: needs the 262-d features, got {x.shape[-1]}")
-        par = list(PARENTS[1:])
         n = self.normalizer
         px = n.denormalize(x)[..., :66].reshape(*x.shape[:-1], 22, 3) * 100.0       # cm
         pr = n.denormalize(recon)[..., :66].reshape(*x.shape[:-1], 22, 3) * 100.0
-        lx = (px[..., 1:, :] - px[..., par, :]).norm(dim=-1)
-        lr = (pr[..., 1:, :] - pr[..., par, :]).norm(dim=-1)
-        bone = (lr - lx).pow(2).mean(-1)                                             # [..., T]
+        bone = (_bone_lengths(pr) - _bone_lengths(px)).pow(2).mean(-1)                                             # [..., T]
         e = pr - px
         acc = (e[..., 2:, :, :] - 2 * e[..., 1:-1, :, :] + e[..., :-2, :, :]).pow(2).sum(-1).mean(-1)
         if mask is None:
