@@ -133,7 +133,11 @@ class TrainConfig:
     # clean latents the DiT's prediction implies are decoded, and a joint may come no closer to the
     # other's torso joints than it does in the decoded truth (nor than 0.10 m). 0: the paper's loss.
     intrusion_weight: float = 0.0
-    intrusion_max_level: float = 1.0  # the term weighs (1 - t / this)^2 per block, 0 above this noise level
+    intrusion_max_level: float = 1.0  # both terms weigh (1 - t / this)^2 per block, 0 above this noise level
+    # DiT: weight of the pair-distance term (train.pair_distance_term): InterGen's joint-distance map, two-sided,
+    # over the joint pairs of the two people closer than `distance_far` metres in the truth. 0: off.
+    distance_weight: float = 0.0
+    distance_far: float = 1.0
     seq_frames: int = 300          # clip or pad (InterHuman 300, Inter-X 156)
     lr: float = 1e-4
     batch_size: int = 64

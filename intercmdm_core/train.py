@@ -484,23 +484,14 @@ def encode_examples(vae: TemporalVAE, examples: list[Example], scale: float, seq
     return torch.stack(lats), torch.stack(masks), caps, kinds, meta
 
 
-def torso_intrusion(vae: TemporalVAE, info: dict, scale: float, block_size: int,
-                    token_mask: torch.Tensor | None = None, near: float = TORSO_NEAR_M,
-                    max_level: float = 1.0) -> torch.Tensor:
-    """The torso-intrusion term of a training step (`train.intrusion_weight`), in cm².
+def decode_implied(vae: TemporalVAE, info: dict, scale: float, block_size: int) -> tuple:
+    """Both people's joints of the clean latents a training step's prediction implies, and of the truth.
 
-    From `blockwise_fm_loss(..., return_info=True)`'s `info`: the clean latents the prediction implies,
-    `z0_hat = z_t - t * v_hat` (per block level t), and the true `z0` are decoded by the (frozen) VAE
-    into both people's joints, which share one canonical frame. For every joint j of one person and
-    every torso joint k (0, 3, 6, 9, 12) of the other, with distances `d_hat` and `d` (truth):
-    `relu(min(d, near) - d_hat)²`, summed over j, k and both people, averaged over real frames with
-    weight `(1 - t / max_level)²` (0 above `max_level`). So a joint may come no closer to the other's
-    torso than it does in the truth, nor than `near` (0.10 m, the `joint_in_torso` statistic); the truth
-    itself costs nothing, and nearly-clean predictions, whose decoded bodies are sharp, count most (at
-    high noise the prediction is a blurred mean of where the other may be, which the term must not push
-    around: with `max_level` 1 and weight 0.1 the velocity loss rose from 0.25 to 0.35 in 200 steps).
-    Gradients reach the DiT only (the VAE's weights are not trained here).
-    """
+    From `blockwise_fm_loss(..., return_info=True)`'s `info`: `z0_hat = z_t - t * v_hat` (per block
+    level t) and the true `z0` are decoded by the (frozen) VAE into joints `[b, 2, F, 22, 3]` (metres,
+    both people in one canonical frame); the prediction's keep their graph (gradients reach the DiT
+    only), the truth's do not. Also returns every frame's noise level `[b, F]`. The terms below share
+    one decode."""
     z0, zt, pred, lv = info["z0"], info["zt"], info["pred"], info["levels_used"]
     if lv.dim() == 2:
         lv = lv[:, None, :].expand(-1, 2, -1)
@@ -515,16 +506,63 @@ def torso_intrusion(vae: TemporalVAE, info: dict, scale: float, block_size: int,
     jh = joints(z_hat)
     with torch.no_grad():
         jr = joints(z0)
+    return jh, jr, lv[:, 0].repeat_interleave(block_size * FRAMES_PER_LATENT, dim=1)
+
+
+def _frame_weights(levels: torch.Tensor, max_level: float, token_mask: torch.Tensor | None) -> torch.Tensor:
+    """`(1 - t / max_level)^2` per frame (0 above `max_level`), 0 on padded frames: `[b, F]`."""
+    w = (1 - levels / max_level).clamp_min(0).pow(2)
+    if token_mask is not None:
+        w = w * token_mask.to(w.dtype).repeat_interleave(FRAMES_PER_LATENT, dim=1)
+    return w
+
+
+def torso_intrusion(vae: TemporalVAE, info: dict, scale: float, block_size: int,
+                    token_mask: torch.Tensor | None = None, near: float = TORSO_NEAR_M,
+                    max_level: float = 1.0, decoded: tuple | None = None) -> torch.Tensor:
+    """The torso-intrusion term of a training step (`train.intrusion_weight`), in cm².
+
+    On the joints of `decode_implied` (pass them as `decoded` to share one decode): for every joint j
+    of one person and every torso joint k (0, 3, 6, 9, 12) of the other, with distances `d_hat`
+    (prediction) and `d` (truth): `relu(min(d, near) - d_hat)²`, summed over j, k and both people,
+    averaged over real frames with weight `(1 - t / max_level)²` (0 above `max_level`). So a joint may
+    come no closer to the other's torso than it does in the truth, nor than `near` (0.10 m, the
+    `joint_in_torso` statistic); the truth itself costs nothing, and nearly-clean predictions, whose
+    decoded bodies are sharp, count most (at high noise the prediction is a blurred mean of where the
+    other may be, which the term must not push around: with `max_level` 1 and weight 0.1 the velocity
+    loss rose from 0.25 to 0.35 in 200 steps).
+    """
+    jh, jr, lv = decoded if decoded is not None else decode_implied(vae, info, scale, block_size)
     tj = list(TORSO_JOINTS)
-    total = jh.new_zeros(b, frames)
+    total = jh.new_zeros(jh.shape[0], jh.shape[2])
     for p in (0, 1):
         dh = ((jh[:, p, :, :, None] - jh[:, 1 - p, :, None, tj]).pow(2).sum(-1) + 1e-8).sqrt()   # [b, F, 22, 5]
         dr = (jr[:, p, :, :, None] - jr[:, 1 - p, :, None, tj]).norm(dim=-1)
         total = total + (100.0 * (dr.clamp(max=near) - dh).clamp_min(0)).pow(2).sum((-1, -2))
-    w = (1 - lv[:, 0] / max_level).clamp_min(0).pow(2).repeat_interleave(block_size * FRAMES_PER_LATENT, dim=1)
-    if token_mask is not None:
-        w = w * token_mask.to(w.dtype).repeat_interleave(FRAMES_PER_LATENT, dim=1)
+    w = _frame_weights(lv, max_level, token_mask)
     return (total * w).sum() / w.sum().clamp_min(1e-6)
+
+
+def pair_distance_term(vae: TemporalVAE, info: dict, scale: float, block_size: int,
+                       token_mask: torch.Tensor | None = None, far: float = 1.0,
+                       max_level: float = 1.0, decoded: tuple | None = None) -> torch.Tensor:
+    """The pair-distance term of a training step (`train.distance_weight`), in cm² per joint pair.
+
+    InterGen's joint-distance-map loss on the joints of `decode_implied`: for every joint of person 1
+    and every joint of person 2 (22 x 22 pairs) whose distance in the truth is below `far` (1 m), the
+    squared difference between the prediction's distance and the truth's, averaged over those pairs
+    with the frame weights of `torso_intrusion`. It is two-sided: it asks the two bodies to be as close
+    as the truth, no closer (bodies inside each other) and no farther (a couple that should hold hands),
+    where the one-sided intrusion term alone, made strong, keeps people apart that belong together.
+    """
+    jh, jr, lv = decoded if decoded is not None else decode_implied(vae, info, scale, block_size)
+    def dist(j):                                      # [b, F, 22, 22]; the epsilon keeps the gradient finite
+        return ((j[:, 0, :, :, None] - j[:, 1, :, None, :]).pow(2).sum(-1) + 1e-8).sqrt()
+    dh, dr = dist(jh), dist(jr)
+    near = (dr < far).to(dh.dtype)
+    err = (100.0 * (dh - dr)).pow(2) * near
+    w = _frame_weights(lv, max_level, token_mask)
+    return (err.sum((-1, -2)) * w).sum() / (near.sum((-1, -2)) * w).sum().clamp_min(1e-6)
 
 
 def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example], out: Path, *, steps: int,
@@ -553,6 +591,10 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         raise ValueError(f"train.intrusion_weight must not be negative, got {tc.intrusion_weight}")
     if not 0 < tc.intrusion_max_level <= 1:
         raise ValueError(f"train.intrusion_max_level must be in (0, 1], got {tc.intrusion_max_level}")
+    if tc.distance_weight < 0:
+        raise ValueError(f"train.distance_weight must not be negative, got {tc.distance_weight}")
+    if not tc.distance_far > 0:
+        raise ValueError(f"train.distance_far must be positive, got {tc.distance_far}")
     lat, tmask, caps, kinds, meta = encode_examples(vae, examples, scale, tc.seq_frames, cfg.block_frames,
                                                     device, yaws=yaws, mirror=mirror, seed=seed)
     enc = text_encoder or build_text_encoder(cfg.text)
@@ -617,11 +659,18 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
                                                  ordered=ordered[idx].to(device), return_info=True)
         n_all = dd.all_sum(count.detach())
         loss = total * dd.world / n_all
-        intrusion = None
-        if tc.intrusion_weight > 0:
-            intrusion = torso_intrusion(vae, info, scale, cfg.dit.block_size, tmask[idx].to(device),
-                                        max_level=tc.intrusion_max_level)
-            loss = loss + tc.intrusion_weight * intrusion
+        intrusion = distance = None
+        if tc.intrusion_weight > 0 or tc.distance_weight > 0:
+            decoded = decode_implied(vae, info, scale, cfg.dit.block_size)
+            if tc.intrusion_weight > 0:
+                intrusion = torso_intrusion(vae, info, scale, cfg.dit.block_size, tmask[idx].to(device),
+                                            max_level=tc.intrusion_max_level, decoded=decoded)
+                loss = loss + tc.intrusion_weight * intrusion
+            if tc.distance_weight > 0:
+                distance = pair_distance_term(vae, info, scale, cfg.dit.block_size, tmask[idx].to(device),
+                                              far=tc.distance_far, max_level=tc.intrusion_max_level,
+                                              decoded=decoded)
+                loss = loss + tc.distance_weight * distance
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(dit.parameters(), tc.grad_clip)
@@ -631,6 +680,8 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         last = {"loss": mean}
         if intrusion is not None:
             last["intrusion"] = float(intrusion.detach())
+        if distance is not None:
+            last["distance"] = float(distance.detach())
         bar.set_postfix(loss=f"{mean:.4f}")
         bar.update(1)
         if step % log_every == 0 or step == steps:

@@ -271,6 +271,35 @@ def test_torso_intrusion_costs_only_what_comes_closer_than_the_truth():
     assert term(_bodies(0.04), mask=none)[0].item() == 0.0
 
 
+def test_pair_distance_term_is_two_sided_and_counts_only_close_pairs():
+    from intercmdm_core.train import decode_implied, pair_distance_term, torso_intrusion
+    vae = _PositionsVAE()
+
+    def term(z_hat, truth, far=1.0, mask=None):
+        pred = torch.zeros_like(z_hat, requires_grad=True)
+        info = {"z0": truth, "zt": z_hat, "pred": pred, "levels_used": torch.full((1, 1), 0.5, dtype=z_hat.dtype)}
+        return pair_distance_term(vae, info, 1.0, 3, mask, far=far), info
+    truth = _bodies(0.6)
+    assert term(truth.clone(), truth)[0].item() == 0.0                 # the truth costs nothing
+    closer, farther = term(_bodies(0.5), truth)[0].item(), term(_bodies(0.7), truth)[0].item()
+    assert closer > 0 and farther > 0                                  # both ways cost
+    # the mean over the close pairs of (100 * (d_hat - d))^2: on a horizontal 10 cm move of the second
+    # body every same-height pair is 10 cm off and the other pairs less, so the mean is below 100 cm²
+    assert 0 < closer <= 100.0 + 1e-9
+    # pairs farther apart than `far` in the truth do not count: bodies 2 m apart cost nothing
+    assert term(_bodies(2.5), _bodies(2.0))[0].item() == 0.0
+    assert term(_bodies(2.5), _bodies(2.0), far=3.0)[0].item() > 0
+    # the gradient reaches the prediction, and one decode serves both terms with the same values
+    loss, info = term(_bodies(0.5), truth)
+    loss.backward()
+    assert info["pred"].grad.abs().sum() > 0
+    dec = decode_implied(vae, info, 1.0, 3)
+    assert torch.equal(pair_distance_term(vae, info, 1.0, 3, decoded=dec), pair_distance_term(vae, info, 1.0, 3))
+    assert torch.equal(torso_intrusion(vae, info, 1.0, 3, decoded=dec), torso_intrusion(vae, info, 1.0, 3))
+    # padded frames do not count
+    assert term(_bodies(0.5), truth, mask=torch.zeros(1, 3, dtype=torch.bool))[0].item() == 0.0
+
+
 def test_dit_training_with_the_intrusion_term(tmp_path):
     """train.intrusion_weight > 0: the term is logged and the run trains; a negative weight is refused."""
     pairs = synthetic_features(4, frames=48)
@@ -282,6 +311,15 @@ def test_dit_training_with_the_intrusion_term(tmp_path):
               progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))
     log = read_log(out)
     assert all("intrusion" in r and np.isfinite(r["intrusion"]) for r in log)
+    dist_out = tmp_path / "dit_distance"
+    train_dit(tiny_cfg(distance_weight=0.01), str(vae_out / "final"), exs, dist_out,
+              steps=2, log_every=1, progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))
+    dlog = read_log(dist_out)
+    assert all("distance" in r and np.isfinite(r["distance"]) and "intrusion" not in r for r in dlog)
+    for bad, match in (({"distance_weight": -1.0}, "distance_weight"), ({"distance_far": 0.0}, "distance_far")):
+        with pytest.raises(ValueError, match=match):
+            train_dit(tiny_cfg(**bad), str(vae_out / "final"), exs, tmp_path / "bad2", steps=1,
+                      progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))
     with pytest.raises(ValueError, match="intrusion_weight"):
         train_dit(tiny_cfg(intrusion_weight=-1.0), str(vae_out / "final"), exs, tmp_path / "bad", steps=1,
                   progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))

@@ -21,6 +21,7 @@ DIT_STEPS=${DIT_STEPS:-600}
 DIT_LR=${DIT_LR:-0.00005}
 INTRUSION=${INTRUSION:-0.005}
 INTRUSION_MAX_LEVEL=${INTRUSION_MAX_LEVEL:-0.3}
+DISTANCE=${DISTANCE:-0}
 # kept out of training, used for the reconstruction numbers of the model card
 HOLDOUT="20_05+21_05,007_10,005_16,006_09,002_03,60_12+61_12,94_14,135_05,test_jumping_1"
 mkdir -p "$RUNS/v3"
@@ -57,7 +58,7 @@ if [ "$DIT_STEPS" -gt 0 ]; then
     $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $RUNS/v4_vae/final --init $RUNS/v4_base --out $RUNS/v4_dit \
         --preset demo --steps $DIT_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
         --independent-pairs 96 --independent-fraction 0.2 --mirror --yaws 4 \
-        --set vae.rigid_latents=$RIGID --set train.intrusion_weight=$INTRUSION --set train.intrusion_max_level=$INTRUSION_MAX_LEVEL \
+        --set vae.rigid_latents=$RIGID --set train.intrusion_weight=$INTRUSION --set train.intrusion_max_level=$INTRUSION_MAX_LEVEL --set train.distance_weight=$DISTANCE \
         --set train.batch_size=16 --set train.seq_frames=144 --set train.lr=$DIT_LR \
         --set "train.lr_milestones=[0.5,0.8]"
     FINAL=$RUNS/v4_dit/final
