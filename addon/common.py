@@ -38,9 +38,9 @@ def np_module():
 
 def bonemap_module():
     try:
-        from ..intercmdm_core import bonemap
+        from ..intercmdm_core.motion import bonemap
     except ImportError:  # repository root on sys.path (development)
-        from intercmdm_core import bonemap
+        from intercmdm_core.motion import bonemap
     return bonemap
 
 

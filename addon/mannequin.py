@@ -27,9 +27,9 @@ import bpy
 import mathutils
 
 try:  # inside the installed extension
-    from ..intercmdm_core import skeleton as _sk
+    from ..intercmdm_core.motion import skeleton as _sk
 except ImportError:  # tests / scripts with the repository root on sys.path
-    from intercmdm_core import skeleton as _sk
+    from intercmdm_core.motion import skeleton as _sk
 
 __all__ = ["PERSON_COLORS", "ANKLE_HEIGHT", "BONE_MAP", "create_mannequin", "mannequin_rest_joints"]
 

@@ -1,5 +1,5 @@
 """The bone-map editor: fill the editor list from a preset (or the detected one), check it against the
-armature's bones and save it as a user preset (`intercmdm_core.bonemap.save_bone_map`)."""
+armature's bones and save it as a user preset (`intercmdm_core.motion.bonemap.save_bone_map`)."""
 from __future__ import annotations
 
 import re

@@ -1,7 +1,7 @@
 """Retargeting: 22 SMPL-style joints -> keyframes on any humanoid armature, and back.
 
 Logic only (no UI). Imports ``bpy``, ``mathutils`` and numpy; never torch. The bone map comes from
-``intercmdm_core.bonemap`` (the same JSON presets the core's BVH loader reads).
+``intercmdm_core.motion.bonemap`` (the same JSON presets the core's BVH loader reads).
 
 Frames and axes
 ---------------
@@ -97,12 +97,12 @@ import mathutils
 from . import control_rig as _control
 
 try:  # inside the installed extension: <ext>/addon/retarget.py next to <ext>/intercmdm_core/
-    from ..intercmdm_core import bonemap as _bonemap
-    from ..intercmdm_core import skeleton as _sk
+    from ..intercmdm_core.motion import bonemap as _bonemap
+    from ..intercmdm_core.motion import skeleton as _sk
     from ..intercmdm_core.motion import cleanup as _cleanup
 except ImportError:  # tests / scripts with the repository root on sys.path
-    from intercmdm_core import bonemap as _bonemap
-    from intercmdm_core import skeleton as _sk
+    from intercmdm_core.motion import bonemap as _bonemap
+    from intercmdm_core.motion import skeleton as _sk
     from intercmdm_core.motion import cleanup as _cleanup
 
 __all__ = [

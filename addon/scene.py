@@ -1,6 +1,6 @@
 """Build, frame and render a two-person scene headless: the logic behind ``intercmdm demo``.
 
-bpy logic only (no UI, no torch): ``intercmdm_core/demo.py`` imports this module inside its command
+bpy logic only (no UI, no torch): ``intercmdm_core/cli/demo.py`` imports this module inside its command
 (``intercmdm_core`` itself never imports bpy at module level), scripts and the add-on may use it too.
 
     from addon import scene as sc

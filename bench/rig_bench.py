@@ -39,7 +39,7 @@ import bpy  # noqa: E402
 
 from addon import retarget as rt  # noqa: E402
 from addon.generation import LIVE_BAKE_INTERVAL_S  # noqa: E402
-from intercmdm_core import bonemap  # noqa: E402
+from intercmdm_core.motion import bonemap  # noqa: E402
 from test_control_rigs import DEF_MAP, generated_rigify_rig, mhx_stand_in  # noqa: E402
 from test_retarget import _fresh, _metarig, direction_errors, synthetic_motion  # noqa: E402
 

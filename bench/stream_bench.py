@@ -2,7 +2,7 @@
 
     python bench/stream_bench.py [--out bench/stream_bench.json] [any `intercmdm bench` option]
 
-The same as `intercmdm bench --out FILE` (see intercmdm_core/bench_cli.py for what is measured).
+The same as `intercmdm bench --out FILE` (see intercmdm_core/cli/bench.py for what is measured).
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from intercmdm_core.bench_cli import cmd_bench  # noqa: E402
+from intercmdm_core.cli.bench import cmd_bench  # noqa: E402
 
 
 def main(argv=None) -> int:

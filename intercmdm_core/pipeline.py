@@ -4,10 +4,11 @@
     motion = pipe.generate(load_timeline("presets/timelines/greeting.json"), seed=0)
     motion.save_npz("motion.npz")
 
-Model (`model/dit.py`, `model/vae.py`), sampler (`sampler.py`, `rollout.py`) and text encoder (`model/text.py`) are
-separate pieces; this file only wires them. The CLI, the worker and the Blender add-on all call
-`generate`, which streams every 12-frame block as soon as it is clean (`on_block`; the clean-up pass
-holds the last 4 frames of each block back until the next block is decoded).
+Model (`model/dit.py`, `model/vae.py`), sampler (`sampling/sampler.py`, `sampling/rollout.py`) and text
+encoder (`model/text.py`) are separate pieces; this file only wires them. The CLI, the worker and the
+Blender add-on all call `generate`, which streams every 12-frame block as soon as it is clean
+(`on_block`; the clean-up pass holds the last 4 frames of each block back until the next block is
+decoded).
 """
 from __future__ import annotations
 
@@ -18,13 +19,13 @@ from typing import Callable
 import numpy as np
 import torch
 
-from . import features as feat
+from .motion import features as feat
 from .checkpoint import (CheckpointError, load_checkpoint, load_module_state, model_id, prefixed,
                          save_checkpoint)
 from .config import FPS, FRAMES_PER_LATENT, InterCMDMConfig
 from .model.dit import DSCausalDiT
-from .rollout import RolloutState, rollout, segment_captions
-from .sampler import GenerationCancelled
+from .sampling.rollout import RolloutState, rollout, segment_captions
+from .sampling.sampler import GenerationCancelled
 from .model.text import TextEncoder, build_text_encoder
 from .timeline import Timeline
 from .model.vae import TemporalVAE, pad_to_multiple
@@ -135,7 +136,7 @@ class InterCMDMPipeline:
         precision = precision or getattr(self, "precision", "fp32")
         engines = self.__dict__.setdefault("_engines", {})
         if precision not in engines:
-            from .engine import StreamEngine
+            from .sampling.engine import StreamEngine
             engines[precision] = StreamEngine(self.dit, precision=precision, threads=torch.get_num_threads())
         return engines[precision]
 
@@ -171,11 +172,12 @@ class InterCMDMPipeline:
                  state: RolloutState | None = None, on_block: Callable | None = None,
                  on_progress: Callable | None = None, should_cancel: Callable | None = None,
                  engine: Callable | None = None, cached: bool = True, cleanup: bool | None = None) -> Motion:
-        """Generate (or, with `state`, extend) a take. See the module docstring of `rollout.py` for the
-        semantics; `observed` [T, 22, 3] world joints selects reaction mode (the other person is the
-        reactor). A segment may give each person its own caption (`text1`, `text2`; see timeline.py);
-        person p then cross-attends to its own caption only. on_block(start_frame, joints [2, n, 22, 3])
-        streams the frames in order as they are clean, each call starting where the last one ended:
+        """Generate (or, with `state`, extend) a take. See the module docstring of `sampling/rollout.py`
+        for the semantics; `observed` [T, 22, 3] world joints selects reaction mode (the other person is
+        the reactor). A segment may give each person its own caption (`text1`, `text2`; see
+        timeline.py); person p then cross-attends to its own caption only. on_block(start_frame, joints
+        [2, n, 22, 3]) streams the frames in order as they are clean, each call starting where the last
+        one ended:
         12-frame blocks without the clean-up pass; with it, the first call has 12 - L frames (L =
         `cleanup.lookahead_frames`, the frames the pass holds back until the next block is decoded), then
         12 each, and the last L at the end of the call.

@@ -32,11 +32,11 @@ import torch.distributed as dist
 
 from .checkpoint import (CheckpointError, load_checkpoint, load_module_state, prefixed,
                          save_checkpoint)
-from .cli import command, resolve_device
+from .cli.main import command, resolve_device
 from .config import FRAMES_PER_LATENT, InterCMDMConfig
 from .model.dit import DSCausalDiT
-from .features import POS, mirror_features, turn_features
-from .flow import blockwise_fm_loss
+from .motion.features import POS, mirror_features, turn_features
+from .sampling.flow import blockwise_fm_loss
 from .model.vae import FeatureNormalizer, TemporalVAE
 from .motion.bodies import TORSO_JOINTS, TORSO_NEAR_M
 

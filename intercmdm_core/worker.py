@@ -188,7 +188,7 @@ class Worker:
 
         state = None
         if cmd == "extend":
-            from .rollout import RolloutState
+            from .sampling.rollout import RolloutState
             raw = _read_state(req)
             try:
                 state = RolloutState.from_bytes(raw)
@@ -207,7 +207,7 @@ class Worker:
         if checkpoint in (None, ""):
             checkpoint = self.default_checkpoint
         precision = req.get("precision") or "fp32"
-        from .engine import PRECISIONS
+        from .sampling.engine import PRECISIONS
         if precision not in PRECISIONS:
             raise RequestError("bad_request", f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         pipe = self._pipeline(checkpoint, req.get("device") or self.device)

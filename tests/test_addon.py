@@ -386,7 +386,7 @@ def test_generate_and_extend_with_a_caption_per_person(scene, ext, tmp_path):
     take = p.take
     assert take.frames == 24 and take.segments_done == 2
     import base64
-    from intercmdm_core.rollout import RolloutState, segment_captions
+    from intercmdm_core.sampling.rollout import RolloutState, segment_captions
     state = RolloutState.from_bytes(base64.b64decode("".join(take.state_text.as_string().split())))
     assert [segment_captions(s) for s in state.segments] == [
         ("one squats | one walks", "one squats", "one walks"), ("stand", "stand", "wave")]
@@ -819,7 +819,7 @@ def test_undo_and_redo_a_generation(scene):
 
 def _walk_motion(frames=36):
     """A plausible two-person motion: the rest skeleton walking forward, swinging its arms and legs."""
-    from intercmdm_core import skeleton
+    from intercmdm_core.motion import skeleton
     from intercmdm_core.pipeline import Motion
     rest = skeleton.rest_joints()
     rest = rest - [0.0, rest[:, 1].min() - 0.05, 0.0]

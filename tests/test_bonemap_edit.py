@@ -1,8 +1,9 @@
 """Bone-map editing (issue 4, "a way to edit the map and save it as a new preset").
 
-- ``intercmdm_core.bonemap``: the user preset folder (``$INTERCMDM_BONE_MAPS``, pointed at a temporary
-  folder here), which ``list_bone_maps`` / ``find_bone_map`` / ``auto_detect`` search before the shipped
-  presets (a user preset shadows a shipped one of the same name), and ``save_bone_map``'s refusals.
+- ``intercmdm_core.motion.bonemap``: the user preset folder (``$INTERCMDM_BONE_MAPS``, pointed at a
+  temporary folder here), which ``list_bone_maps`` / ``find_bone_map`` / ``auto_detect`` search before
+  the shipped presets (a user preset shadows a shipped one of the same name), and ``save_bone_map``'s
+  refusals.
 - The add-on, installed from its built zip as in test_addon.py and driven through ``bpy.ops``: a
   mannequin with a renamed bone that the detection misses, Edit Bone Map, pick the renamed bone, Save
   as Preset, and the preset is then what generation (``plan_job``) and the retargeter resolve.
@@ -16,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from intercmdm_core import bonemap
-from intercmdm_core.skeleton import JOINT_NAMES
+from intercmdm_core.motion import bonemap
+from intercmdm_core.motion.skeleton import JOINT_NAMES
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = "builtin:tiny"

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from intercmdm_core import bonemap
-from intercmdm_core import features as F
+from intercmdm_core.motion import bonemap
+from intercmdm_core.motion import features as F
 from intercmdm_core.data import bvh as B
 from intercmdm_core.data import cmu
-from intercmdm_core.skeleton import JOINT_INDEX, JOINT_NAMES
+from intercmdm_core.motion.skeleton import JOINT_INDEX, JOINT_NAMES
 
 CMU_UNIT = 0.056444
 ROT = ("Zrotation", "Yrotation", "Xrotation")
@@ -253,7 +253,7 @@ def test_bone_map_errors_name_the_problem(tmp_path):
 
 
 def test_bonemap_imports_without_numpy_or_torch():
-    code = ("import sys; import intercmdm_core.bonemap as b; "
+    code = ("import sys; import intercmdm_core.motion.bonemap as b; "
             "assert 'numpy' not in sys.modules and 'torch' not in sys.modules, sorted(sys.modules); "
             "print(len(b.list_bone_maps()))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,

@@ -11,8 +11,8 @@ import pytest
 from intercmdm_core.config import CleanupConfig, InterCMDMConfig
 from intercmdm_core.eval import physics as PH
 from intercmdm_core.motion import cleanup as CU
-from intercmdm_core.rotations import rot_y
-from intercmdm_core.skeleton import PARENTS, rest_joints
+from intercmdm_core.motion.rotations import rot_y
+from intercmdm_core.motion.skeleton import PARENTS, rest_joints
 
 REPO = Path(__file__).resolve().parents[1]
 FPS = 30
@@ -340,7 +340,7 @@ TL = {"segments": [{"text": "two people walk", "seconds": 0.8}, {"text": "they s
 
 def test_pipeline_cleans_streams_and_extends_without_a_seam(tiny_ckpt):
     from intercmdm_core.pipeline import InterCMDMPipeline
-    from intercmdm_core.rollout import RolloutState
+    from intercmdm_core.sampling.rollout import RolloutState
     from intercmdm_core.timeline import parse_timeline
     pipe = InterCMDMPipeline.from_checkpoint(tiny_ckpt)
     blocks = []
@@ -379,7 +379,7 @@ def test_pipeline_reaction_mode_keeps_the_observed_person(tiny_ckpt):
 
 
 def test_cli_no_cleanup_and_eval_physics_cleanup(tiny_ckpt, tmp_path, capsys):
-    from intercmdm_core.cli import main
+    from intercmdm_core.cli.main import main
     from intercmdm_core.pipeline import Motion
     tl = tmp_path / "tl.json"
     tl.write_text(json.dumps(TL))
@@ -413,7 +413,7 @@ def test_worker_cleanup_field(tiny_ckpt):
 # ----------------------------------------------------------------------------- real mocap
 
 def test_real_cmu_pairs_barely_move(shared_data):
-    from intercmdm_core.evaluate import physics_bvh_take
+    from intercmdm_core.eval.commands import physics_bvh_take
     rows = [ln.split("\t") for ln in (shared_data / "cmu" / "pairs" / "PAIRS.tsv").read_text().splitlines()[1:]]
     changes = []
     for r in rows:

@@ -16,7 +16,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from addon import retarget as rt  # noqa: E402
-from intercmdm_core import bonemap  # noqa: E402
+from intercmdm_core.motion import bonemap  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))     # --import-mode=importlib: the helpers by name
 from test_retarget import FPS, _fresh, direction_errors, synthetic_motion  # noqa: E402
 

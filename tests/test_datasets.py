@@ -8,9 +8,9 @@ import torch
 
 from intercmdm_core.data.interhuman import (InterHumanDataset, fit_length, read_captions, read_split)
 from intercmdm_core.data.interx import InterXDataset, axis_angle_to_rot6d, load_interx_person
-from intercmdm_core.features import FEATURE_DIM, VEL, ZUP_TO_YUP
-from intercmdm_core.rotations import matrix_to_rot6d
-from intercmdm_core.skeleton import JOINT_INDEX, rest_joints
+from intercmdm_core.motion.features import FEATURE_DIM, VEL, ZUP_TO_YUP
+from intercmdm_core.motion.rotations import matrix_to_rot6d
+from intercmdm_core.motion.skeleton import JOINT_INDEX, rest_joints
 
 torch.set_num_threads(1)
 

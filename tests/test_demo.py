@@ -1,4 +1,4 @@
-"""`intercmdm demo` (intercmdm_core/demo.py, addon/scene.py, addon/export.py), headless through bpy.
+"""`intercmdm demo` (intercmdm_core/cli/demo.py, addon/scene.py, addon/export.py), headless through bpy.
 
 - the command with random tiny weights and ``--frames-only`` (in a child process, so this process's
   bpy state stays clean), then its ``demo.blend`` opened here: two armatures with their actions, the
@@ -31,9 +31,9 @@ bpy = pytest.importorskip("bpy")
 from addon import export as ex  # noqa: E402
 from addon import retarget as rt  # noqa: E402
 from addon import scene as sc  # noqa: E402
-from intercmdm_core import demo  # noqa: E402
-from intercmdm_core import skeleton as sk  # noqa: E402
-from intercmdm_core.cli import main as cli_main  # noqa: E402
+from intercmdm_core.cli import demo  # noqa: E402
+from intercmdm_core.motion import skeleton as sk  # noqa: E402
+from intercmdm_core.cli.main import main as cli_main  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
@@ -48,8 +48,8 @@ def _env():
 
 
 def run_demo_cli(args, timeout=300):
-    """`intercmdm demo ...` through ``intercmdm_core.cli.main`` in a child process."""
-    code = "import sys; from intercmdm_core.cli import main; sys.exit(main(sys.argv[1:]))"
+    """`intercmdm demo ...` through ``intercmdm_core.cli.main.main`` in a child process."""
+    code = "import sys; from intercmdm_core.cli.main import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.run([sys.executable, "-c", code, "demo", *args], cwd=REPO, env=_env(),
                           capture_output=True, text=True, timeout=timeout)
 

@@ -1,5 +1,5 @@
-"""The cached streaming engine (engine.py): equal to the uncached sampler for every mask, finality
-rules that matter, bounded cache memory, streaming, options. No test asserts a time."""
+"""The cached streaming engine (sampling/engine.py): equal to the uncached sampler for every mask,
+finality rules that matter, bounded cache memory, streaming, options. No test asserts a time."""
 import json
 
 import numpy as np
@@ -8,10 +8,10 @@ import torch
 
 from intercmdm_core.config import DiTConfig, InterCMDMConfig
 from intercmdm_core.model.dit import DSCausalDiT
-from intercmdm_core.engine import StreamEngine, physical_cores
+from intercmdm_core.sampling.engine import StreamEngine, physical_cores
 from intercmdm_core.model.masks import build_mask
-from intercmdm_core.rollout import RolloutState, rollout
-from intercmdm_core.sampler import Denoiser, SegmentSpec, sample_segment, uncond_text
+from intercmdm_core.sampling.rollout import RolloutState, rollout
+from intercmdm_core.sampling.sampler import Denoiser, SegmentSpec, sample_segment, uncond_text
 from intercmdm_core.timeline import parse_timeline
 
 TOL = 1e-4          # relative, fp32
@@ -288,7 +288,7 @@ def test_bf16_is_close_and_threads_are_configurable(model):
 
 
 def test_bench_cli_smoke(capsys, tmp_path):
-    from intercmdm_core.cli import main
+    from intercmdm_core.cli.main import main
     out = tmp_path / "b.json"
     assert main(["bench", "--preset", "tiny", "--quick", "--json", "--out", str(out)]) == 0
     data = json.loads(out.read_text())
@@ -369,7 +369,7 @@ def test_int8_uses_torch_dynamic_quantization(model):
 def test_the_gpu_matmul_path_on_cpu(model, monkeypatch):
     """On a GPU, bf16 and fp16 run the plain batched matmul (no oneDNN prepacking): the same code runs
     here with prepacking switched off and must match fp32 to reduced-precision rounding."""
-    import intercmdm_core.engine as engine_mod
+    import intercmdm_core.sampling.engine as engine_mod
     monkeypatch.setattr(engine_mod, "_can_prepack", lambda: False)
     segs = [{"text": "a", "seconds": 1.6, "mask": "leader_follower", "delta": 4}, {"text": "b", "seconds": 0.8}]
     for precision, tol in (("bf16", 0.05), ("fp16", 0.02)):
@@ -456,7 +456,7 @@ def test_fp32_engine_shares_layer_by_layer(monkeypatch):
     """Each layer's model weights become views of its stacks before the next layer is stacked, so the
     old weights are freed one layer at a time (the build's transient is one layer's weights; all at
     once, 160 MiB for Base, it was the peak RSS of a generating process)."""
-    import intercmdm_core.engine as E
+    import intercmdm_core.sampling.engine as E
     torch.manual_seed(2)
     m = DSCausalDiT(DiTConfig(latent_dim=8, hidden=32, layers=3, heads=2, text_dim=16, freq_dim=32)).eval()
     own = [lay.persons[0].q.weight.untyped_storage().data_ptr() for lay in m.layers]

@@ -1,4 +1,4 @@
-"""`intercmdm eval recon | long-horizon | t2m` and `intercmdm data-check` (intercmdm_core/evaluate.py)."""
+"""`intercmdm eval recon | long-horizon | t2m` and `intercmdm data-check` (intercmdm_core/eval/commands.py)."""
 import json
 from pathlib import Path
 
@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from intercmdm_core import evaluate as E
-from intercmdm_core import features as F
-from intercmdm_core.cli import main
+from intercmdm_core.eval import commands as E
+from intercmdm_core.motion import features as F
+from intercmdm_core.cli.main import main
 from intercmdm_core.config import InterCMDMConfig
 from intercmdm_core.pipeline import InterCMDMPipeline
-from intercmdm_core.skeleton import JOINT_NAMES, PARENTS, REST_OFFSETS
+from intercmdm_core.motion.skeleton import JOINT_NAMES, PARENTS, REST_OFFSETS
 from intercmdm_core.timeline import Timeline, parse_timeline
 from intercmdm_core.model.vae import pad_to_multiple
 
@@ -313,7 +313,7 @@ def test_t2m_command_plumbing(tiny_ckpt, tmp_path, monkeypatch, capsys):
     stand-ins that record what they are given."""
     from types import SimpleNamespace
 
-    from intercmdm_core import evaluator as ev
+    from intercmdm_core.eval import evaluator as ev
     seen = []
     monkeypatch.setattr(ev.InterCLIPEvaluator, "from_checkpoint",
                         classmethod(lambda cls, path, **kw: SimpleNamespace(tokenizer=object(), path=path)))
@@ -398,7 +398,7 @@ def test_data_check_reports_corrupt_files_never_fatal(tmp_path, capsys):
 def test_cli_long_horizon_precision(tmp_path, capsys):
     """--precision picks the streaming engine's weight format: int8 gives slightly different motion."""
     import numpy as np
-    from intercmdm_core.bench_cli import randomize
+    from intercmdm_core.cli.bench import randomize
     live = InterCMDMPipeline.from_config(InterCMDMConfig.preset("tiny"), seed=0)
     randomize(live.dit, 0)                 # open the gates: the default init gives zero velocity
     tiny_ckpt = live.save(tmp_path / "live")

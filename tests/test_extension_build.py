@@ -101,7 +101,9 @@ def test_zip_contents(built):
     for must in ("blender_manifest.toml", "__init__.py", "addon/__init__.py", "addon/generation.py",
                  "addon/properties.py", "addon/worker_client.py", "addon/deps.py", "addon/timeline_io.py",
                  "addon/retarget.py", "addon/mannequin.py", "intercmdm_core/worker.py",
-                 "intercmdm_core/pipeline.py", "intercmdm_core/bonemap.py", "presets/timelines/greeting.json",
+                 "intercmdm_core/pipeline.py", "intercmdm_core/motion/bonemap.py",
+                 "intercmdm_core/motion/skeleton.py", "intercmdm_core/sampling/engine.py",
+                 "intercmdm_core/cli/main.py", "presets/timelines/greeting.json",
                  "presets/timelines/cmu_long.json", "presets/bone_maps/mannequin.json"):
         assert must in names, must
     for n in names:

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 import torch
 
-from intercmdm_core import features as F
-from intercmdm_core import rotations as R
-from intercmdm_core import skeleton as S
+from intercmdm_core.motion import features as F
+from intercmdm_core.motion import rotations as R
+from intercmdm_core.motion import skeleton as S
 
 
 def random_rotations(rng, n, max_angle):

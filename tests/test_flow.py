@@ -6,7 +6,7 @@ import torch
 
 from intercmdm_core.config import DiTConfig, TrainConfig
 from intercmdm_core.model.dit import DSCausalDiT
-from intercmdm_core.flow import blockwise_fm_loss, noise_blocks, sample_mask_choice
+from intercmdm_core.sampling.flow import blockwise_fm_loss, noise_blocks, sample_mask_choice
 
 
 def test_noise_blocks_per_block_levels_shared_by_both_people():

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from intercmdm_core import metrics as M
-from intercmdm_core.evaluator import ClipBPETokenizer, InterCLIPEvaluator, evaluate_t2m
+from intercmdm_core.eval import metrics as M
+from intercmdm_core.eval.evaluator import ClipBPETokenizer, InterCLIPEvaluator, evaluate_t2m
 
 
 # ================================================================================================

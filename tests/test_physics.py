@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from intercmdm_core.cli import main
+from intercmdm_core.cli.main import main
 from intercmdm_core.eval import physics as PH
 from intercmdm_core.motion import bodies as B
-from intercmdm_core.rotations import rot_y
-from intercmdm_core.skeleton import rest_joints
+from intercmdm_core.motion.rotations import rot_y
+from intercmdm_core.motion.skeleton import rest_joints
 
 FPS = 30
 

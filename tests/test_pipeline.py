@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from intercmdm_core.checkpoint import CheckpointError
-from intercmdm_core.cli import main
+from intercmdm_core.cli.main import main
 from intercmdm_core.config import InterCMDMConfig, SamplerConfig
 from intercmdm_core.pipeline import InterCMDMPipeline, Motion
-from intercmdm_core.rollout import RolloutState
+from intercmdm_core.sampling.rollout import RolloutState
 from intercmdm_core.timeline import TimelineError, load_timeline, loads_timeline, parse_timeline
 
 TL = {"segments": [{"text": "two people walk", "seconds": 0.8},

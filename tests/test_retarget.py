@@ -31,8 +31,8 @@ bpy = pytest.importorskip("bpy")
 
 from addon import mannequin as mq  # noqa: E402
 from addon import retarget as rt  # noqa: E402
-from intercmdm_core import bonemap  # noqa: E402
-from intercmdm_core import skeleton as sk  # noqa: E402
+from intercmdm_core.motion import bonemap  # noqa: E402
+from intercmdm_core.motion import skeleton as sk  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 FPS = 30

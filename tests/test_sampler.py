@@ -7,9 +7,9 @@ import torch
 
 from intercmdm_core.config import DiTConfig, InterCMDMConfig
 from intercmdm_core.model.dit import DSCausalDiT
-from intercmdm_core.rollout import RolloutState, rollout
-from intercmdm_core.sampler import (Denoiser, SegmentSpec, block_noise, flow_schedule, sample_segment,
-                                    uncond_text, view_bottom)
+from intercmdm_core.sampling.rollout import RolloutState, rollout
+from intercmdm_core.sampling.sampler import (Denoiser, SegmentSpec, block_noise, flow_schedule,
+                                             sample_segment, uncond_text, view_bottom)
 from intercmdm_core.timeline import parse_timeline
 
 BS, D = 3, 8
@@ -256,7 +256,7 @@ def test_flow_schedule_shift_and_bounds():
 # ------------------------------------------------------------------ a caption per person
 
 def test_text_condition_forms_and_each_caption_encoded_once():
-    from intercmdm_core.rollout import text_condition
+    from intercmdm_core.sampling.rollout import text_condition
     from intercmdm_core.timeline import Segment
     calls = []
 
@@ -308,7 +308,7 @@ def test_cfg_drops_both_peoples_captions():
             seen["text"], seen["mask"] = text.clone(), text_mask.clone()
             return torch.zeros_like(z)
 
-    from intercmdm_core.rollout import text_condition
+    from intercmdm_core.sampling.rollout import text_condition
     from intercmdm_core.timeline import Segment
     cond = text_condition(encode, Segment("walk", 1.0, text1="squat"))
     Denoiser(M(), cond, uncond_text(*cond), 2.0)(torch.zeros(1, 2, 3, 2), torch.zeros(1, 2, 1), None, None)
@@ -337,6 +337,6 @@ def test_caption_per_person_in_the_state_and_old_states_still_extend(tiny_model)
     rest = rollout(tiny_model, encode, parse_timeline({"segments": segs[1:]}), state=RolloutState.from_bytes(old),
                    **KW)
     assert torch.equal(rest.latents, whole.latents)
-    from intercmdm_core.rollout import segment_captions
+    from intercmdm_core.sampling.rollout import segment_captions
     assert [segment_captions(s) for s in rest.segments] == [("walk", "walk", "walk"),
                                                            ("squat | walk on", "squat", "walk on")]

@@ -12,7 +12,7 @@ import torch
 from intercmdm_core.checkpoint import load_checkpoint
 from intercmdm_core.config import InterCMDMConfig
 from intercmdm_core.model.text import RandomTextEncoder
-from intercmdm_core.features import turn_features
+from intercmdm_core.motion.features import turn_features
 from intercmdm_core.train import (Example, apply_overrides, draw_turns, lr_at, train_dit, train_vae,
                                   vae_feature_weights)
 

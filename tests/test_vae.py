@@ -364,8 +364,8 @@ def test_body_terms_measure_bone_stretch_and_jitter_in_cm2():
     error, zero for a constant offset or a steady drift, 16 a² for an error flipping ±a every frame."""
     import torch as _t
     from intercmdm_core.config import VAEConfig as _C
-    from intercmdm_core.features import encode
-    from intercmdm_core.skeleton import REST_OFFSETS, PARENTS
+    from intercmdm_core.motion.features import encode
+    from intercmdm_core.motion.skeleton import REST_OFFSETS, PARENTS
     from intercmdm_core.model.vae import TemporalVAE as _V
     vae = _V(_C(width=16, latent_dim=8))
     rest = np.zeros((22, 3))
@@ -403,7 +403,7 @@ def test_body_terms_measure_bone_stretch_and_jitter_in_cm2():
 
 # ---------------------------------------------------------------------------------------------- rigid bones
 def _bone_lengths(vae, y):
-    from intercmdm_core.skeleton import PARENTS
+    from intercmdm_core.motion.skeleton import PARENTS
     pos = vae.normalizer.denormalize(y)[..., :66].reshape(*y.shape[:-1], 22, 3)
     return (pos[..., 1:, :] - pos[..., list(PARENTS[1:]), :]).norm(dim=-1)
 
@@ -425,7 +425,7 @@ def test_rigid_bones_fixes_lengths_and_streams_exactly(rigid):
     # the fixed lengths are the mean over the first R latents' frames of the raw decoded lengths
     assert torch.allclose(fixed[..., 0, :], raw_lens[..., :4 * rigid, :].mean(-2), atol=1e-9)
     # directions and the root are the decoder's own; the other features are untouched
-    from intercmdm_core.skeleton import PARENTS
+    from intercmdm_core.motion.skeleton import PARENTS
     def dirs(v, y):
         pos = v.normalizer.denormalize(y)[..., :66].reshape(*y.shape[:-1], 22, 3)
         d = pos[..., 1:, :] - pos[..., list(PARENTS[1:]), :]

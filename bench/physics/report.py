@@ -25,7 +25,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
 from intercmdm_core.eval.physics import physics_stats, summarize  # noqa: E402
-from intercmdm_core.evaluate import _clean, physics_bvh_take, physics_cleaned  # noqa: E402
+from intercmdm_core.eval.commands import _clean, physics_bvh_take, physics_cleaned  # noqa: E402
 
 SHOWN = [("skating_m_s", "skating m/s", "{:.2f}"), ("floor_penetration_share", "under floor (2 cm)", "{:.1%}"),
          ("limb_length_variation", "limb variation", "{:.1%}"), ("jitter_m_s2", "jitter m/s²", "{:.1f}"),
@@ -65,7 +65,7 @@ def main() -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
 
     from intercmdm_core.pipeline import InterCMDMPipeline
-    from intercmdm_core.rollout import RolloutState
+    from intercmdm_core.sampling.rollout import RolloutState
     from intercmdm_core.timeline import Segment, Timeline, load_timeline
     pipe = InterCMDMPipeline.from_checkpoint()
     raw_takes, clean_takes, cost = [], [], []

@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import bonemap as _bonemap
-from ..rotations import euler_to_matrix
-from ..skeleton import JOINT_NAMES, NUM_JOINTS
+from ..motion import bonemap as _bonemap
+from ..motion.rotations import euler_to_matrix
+from ..motion.skeleton import JOINT_NAMES, NUM_JOINTS
 
 FPS = 30
 _CHANNEL_NAMES = {"Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation"}
@@ -399,7 +399,7 @@ def load_bvh_joints(path, bone_map=None, target_fps: float = FPS, *, units_to_m:
     """Load a humanoid BVH onto the 22 SMPL-style joints.
 
     ``path``: the BVH file. ``bone_map``: ``None`` (auto-detect among the user's and the shipped
-    bone-map presets, see ``bonemap.py``; only ``bone_map_dir`` when given), a preset name, a path
+    bone-map presets, see ``motion/bonemap.py``; only ``bone_map_dir`` when given), a preset name, a path
     to a bone-map JSON, or a bone-map dict. ``units_to_m`` and ``drop_first_frame`` override the
     bone map's ``"units_to_m"`` (default 0.01, cm) and ``"drop_first_frame"`` (true: drop frame 0,
     a T-pose a converter added; false: keep it; default ``"auto"``: drop it when it is one,

@@ -40,8 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..features import canonicalize_pair, canonicalize_single, encode
-from ..rotations import rot_y
+from ..motion.features import canonicalize_pair, canonicalize_single, encode
+from ..motion.rotations import rot_y
 from .bvh import FPS, load_bvh_joints
 
 

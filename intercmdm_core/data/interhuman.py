@@ -14,7 +14,7 @@ Raw npy columns, as InterGen's ``load_motion`` reads them: ``[0 : 22*3]`` are th
 ``[62*3 : 62*3 + 21*6]`` are the 6D rotations of joints 1..21 (SMPL's local rotations).
 
 Processing (SPEC section 2, InterGen's ``process_motion_np`` + ``rigid_transform``), all done by
-``features.py``: z-up -> y-up; clip to the wanted length; the pair goes into person 1's canonical
+``motion/features.py``: z-up -> y-up; clip to the wanted length; the pair goes into person 1's canonical
 frame (each person floored at its own lowest y, person 1's first-frame root at XZ = 0 facing +Z,
 person 2 moved rigidly with person 1); contacts; the 262-d features. A motion of ``T`` frames gives
 ``T - 1`` feature frames (the last frame only feeds the last velocity), so ``seq_frames + 1`` raw
@@ -36,9 +36,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .. import features as F
-from ..features import VEL
-from ..skeleton import NUM_JOINTS
+from ..motion import features as F
+from ..motion.features import VEL
+from ..motion.skeleton import NUM_JOINTS
 
 log = logging.getLogger(__name__)
 

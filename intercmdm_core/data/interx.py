@@ -36,8 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import rotations as rot
-from ..skeleton import NUM_JOINTS
+from ..motion import rotations as rot
+from ..motion.skeleton import NUM_JOINTS
 from .interhuman import PairDataset, PairRecord, read_split
 
 __all__ = ["InterXDataset", "load_interx_person", "smplx_joints", "axis_angle_to_rot6d",

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..motion.bodies import (BODY_CAPSULES, TORSO_JOINTS, TORSO_NEAR_M, capsule_overlaps)
-from ..skeleton import FOOT_JOINTS, NUM_JOINTS, PARENTS
+from ..motion.skeleton import FOOT_JOINTS, NUM_JOINTS, PARENTS
 
 FPS = 30
 # a foot joint is in ground contact while it is this low (metres above the floor): ankles, toes

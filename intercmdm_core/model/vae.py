@@ -2,7 +2,7 @@
 
 Shapes and conventions
 ----------------------
-- Features are the 262-d InterHuman features (see `features.py`), **normalised** with a
+- Features are the 262-d InterHuman features (see `motion/features.py`), **normalised** with a
   `FeatureNormalizer` before they reach the VAE. Motion tensors are `[..., T, D]` (frames at 30 fps,
   `D = config.in_dim`); latents are `[..., T', d_z]` with `T' = T / 4` (one latent step = 4 frames).
   Any leading dimensions are treated as batch, so `[batch, 2, T, D]` (both people) works directly:
@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import FRAMES_PER_LATENT, VAEConfig
-from ..skeleton import PARENTS
+from ..motion.skeleton import PARENTS
 
 __all__ = [
     "CausalConv1d", "CausalResDown", "CausalResUp", "CausalStack", "TemporalVAE",

@@ -69,7 +69,7 @@ from dataclasses import asdict
 import numpy as np
 
 from ..config import CleanupConfig
-from ..skeleton import NUM_JOINTS, PARENTS
+from .skeleton import NUM_JOINTS, PARENTS
 from .bodies import (CAPSULE_A, CAPSULE_B, CAPSULE_NAMES, CAPSULE_RADII, HAND_CAPSULES,
                      TORSO_JOINTS, TORSO_NEAR_M, capsule_overlaps, closest_points)
 

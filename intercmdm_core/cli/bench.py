@@ -44,7 +44,7 @@ import resource
 import sys
 import time
 
-from .cli import command
+from .main import command
 
 LAT_FRAMES = (90, 300)
 SCALE_FRAMES = (300, 1200, 3840)
@@ -98,7 +98,7 @@ def cpu_flags() -> dict:
 def machine_info() -> dict:
     import torch
 
-    from .engine import physical_cores
+    from ..sampling.engine import physical_cores
     model = ""
     try:
         with open("/proc/cpuinfo") as f:
@@ -147,7 +147,7 @@ def matmul_peak(threads: int, seconds: float = 0.6, device: str = "cpu") -> dict
     (the engine's int8 format), activation quantization included."""
     import torch
 
-    from .engine import _can_int8, _int8_linear
+    from ..sampling.engine import _can_int8, _int8_linear
     torch.set_num_threads(threads)
     dev = torch.device(device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else None
@@ -189,7 +189,7 @@ class PrecomputedText:
 
 def _text_encoder(cfg, quick: bool):
     """The preset's encoder (random-weight DistilBERT for Base, MiniLM for demo) or the random one."""
-    from .model.text import DistilBertEncoder, MiniLMEncoder, RandomTextEncoder
+    from ..model.text import DistilBertEncoder, MiniLMEncoder, RandomTextEncoder
     if not quick:
         try:
             if cfg.text.kind == "distilbert":
@@ -216,7 +216,7 @@ def randomize(dit, seed: int = 0):
 
 
 def _timeline(frames: int, seg_frames: int | None):
-    from .timeline import parse_timeline
+    from ..timeline import parse_timeline
     if not seg_frames:
         return parse_timeline({"segments": [{"text": "two people walk towards each other and shake hands",
                                              "seconds": frames / 30.0}]})
@@ -287,8 +287,8 @@ def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1):
 
 def _naive_factory(pipe, counter):
     """The uncached reference Denoiser, counting its matmul FLOPs per call."""
-    from .engine import model_flops_per_token
-    from .sampler import Denoiser
+    from ..sampling.engine import model_flops_per_token
+    from ..sampling.sampler import Denoiser
     cfg = pipe.dit.cfg
 
     def make(cond, unc, w):
@@ -318,18 +318,18 @@ def trained_quality(a, precisions: list) -> dict:
     latent rollout of presets/timelines/cmu_long.json (within 5 % of fp32's to pass)."""
     import torch
 
-    from .pipeline import InterCMDMPipeline
-    from .timeline import load_timeline
+    from ..pipeline import InterCMDMPipeline
+    from ..timeline import load_timeline
     try:
         pipe = InterCMDMPipeline.from_checkpoint(device=a.device)
     except Exception as exc:  # checkpoint or its text encoder missing
         return {"skipped": f"demo checkpoint unavailable: {exc}"}
     frames, steps = (24, min(a.steps, 4)) if a.quick else (96, None)
     tl = _timeline(frames, None)
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     long_tl = load_timeline(os.path.join(root, LONG_TIMELINE))
     if a.quick:
-        from .timeline import Timeline
+        from ..timeline import Timeline
         long_tl = Timeline(long_tl.segments[:2])
     out, ref = {"checkpoint": pipe.model_id, "frames": frames, "long_timeline": LONG_TIMELINE}, {}
     # one thread: this is about quality, not speed (the result does not depend on it), and a second
@@ -346,7 +346,7 @@ def trained_quality(a, precisions: list) -> dict:
 def _trained_runs(pipe, precisions, tl, long_tl, steps, out, ref):
     import numpy as np
 
-    from .metrics import bnb_ratio
+    from ..eval.metrics import bnb_ratio
     for p in precisions:
         eng = pipe.engine(p)
         j = pipe.generate(tl, steps=steps, seed=0, engine=eng).joints
@@ -364,7 +364,7 @@ def _trained_runs(pipe, precisions, tl, long_tl, steps, out, ref):
 
 
 def _precisions(a) -> list:
-    from .engine import _can_int8
+    from ..sampling.engine import _can_int8
     if a.device != "cpu":
         return ["fp32", "bf16", "fp16"] if a.bf16 else ["fp32", "fp16"]
     out = ["fp32"] + (["bf16"] if a.bf16 else [])
@@ -379,7 +379,7 @@ def choose_threads(pipe, engine, steps: int, frames: int = 60, repeat: int = 2) 
     more than it brings)."""
     import torch
 
-    from .engine import physical_cores
+    from ..sampling.engine import physical_cores
     cands = sorted({1, physical_cores()})
     times = {t: [] for t in cands}
     for _ in range(repeat):
@@ -423,9 +423,9 @@ def bench_preset(name: str, a) -> dict:
     import numpy as np
     import torch
 
-    from .config import InterCMDMConfig
-    from .engine import StreamEngine
-    from .pipeline import InterCMDMPipeline
+    from ..config import InterCMDMConfig
+    from ..sampling.engine import StreamEngine
+    from ..pipeline import InterCMDMPipeline
 
     cfg = InterCMDMConfig.preset(name)
     if a.window_hop is not None:
@@ -594,7 +594,7 @@ def _run_scaling_child(name: str, a, precision: str, threads: int) -> dict:
         cmd.append("--quick")
     if a.window_hop is not None:
         cmd += ["--window-hop", str(a.window_hop)]
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if out.returncode != 0:
@@ -615,8 +615,8 @@ def _scaling_child(name: str, a, cfg, scale_frames, seg) -> dict:
     import numpy as np
     import torch
 
-    from .engine import StreamEngine
-    from .pipeline import InterCMDMPipeline
+    from ..sampling.engine import StreamEngine
+    from ..pipeline import InterCMDMPipeline
     enc, enc_name = _text_encoder(cfg, a.quick)
     text = PrecomputedText(enc, _captions(a.quick, seg))
     pipe = InterCMDMPipeline.from_config(cfg, seed=0, text_encoder=text, device=a.device)
@@ -719,7 +719,7 @@ def _threads_arg(text: str) -> str:
 
 @command("bench", "benchmark the cached streaming engine (speed, latency, memory)")
 def cmd_bench(argv):
-    from .engine import PRECISIONS, physical_cores
+    from ..sampling.engine import PRECISIONS, physical_cores
     p = argparse.ArgumentParser(prog="intercmdm bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="base,demo", help="comma-separated presets (base, demo, tiny)")
     p.add_argument("--json", action="store_true", help="print the report as JSON (else a table)")

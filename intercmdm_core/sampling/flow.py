@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .config import TrainConfig
-from .model.masks import MASK_KINDS, build_mask
+from ..config import TrainConfig
+from ..model.masks import MASK_KINDS, build_mask
 
 
 @dataclass

@@ -38,7 +38,7 @@ from typing import Callable
 
 import torch
 
-from .model.masks import build_mask
+from ..model.masks import build_mask
 
 
 class GenerationCancelled(RuntimeError):

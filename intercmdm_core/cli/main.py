@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from .model.masks import MASK_KINDS
+from ..model.masks import MASK_KINDS
 
 _COMMANDS = {}
 
@@ -71,7 +71,7 @@ def cmd_generate(argv):
     p.add_argument("--observed-person", type=int, choices=(1, 2), default=1)
     p.add_argument("--state-out", default=None, help="save the rollout state here (to extend later)")
     p.add_argument("--extend", default=None, help="continue from a saved rollout state")
-    from .engine import PRECISIONS
+    from ..sampling.engine import PRECISIONS
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="the streaming engine's weight format: fp32 (exact, default), bf16 (AMX / "
                    "AVX-512-BF16 CPUs, GPUs), fp16 (GPUs), int8 (CPUs; docs/ENGINE.md)")
@@ -79,9 +79,9 @@ def cmd_generate(argv):
 
     from tqdm import tqdm
 
-    from .pipeline import InterCMDMPipeline, Motion
-    from .rollout import RolloutState
-    from .timeline import load_timeline
+    from ..pipeline import InterCMDMPipeline, Motion
+    from ..sampling.rollout import RolloutState
+    from ..timeline import load_timeline
 
     timeline = load_timeline(a.timeline)
     out = Path(a.out)
@@ -116,11 +116,12 @@ def cmd_generate(argv):
 
 def _register_optional():
     """Sub-commands that live in their own modules register themselves on import."""
-    for mod in ("train", "evaluate", "data.cmu", "demo", "bench_cli"):
+    root = __package__.rpartition(".")[0]      # the core package (this module lives in its cli/)
+    for mod in ("train", "eval.commands", "data.cmu", "cli.demo", "cli.bench"):
         try:
-            __import__(f"{__package__}.{mod}", fromlist=["_"])
+            __import__(f"{root}.{mod}", fromlist=["_"])
         except ModuleNotFoundError as exc:
-            if exc.name and exc.name.startswith(__package__ + "." + mod.split(".")[0]):
+            if exc.name and exc.name.startswith(root + "." + mod.split(".")[0]):
                 continue
             raise
 

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from . import metrics as M
-from .cli import _positive_int, command, resolve_device
+from ..cli.main import _positive_int, command, resolve_device
 
 STRATEGIES = ("latent", "naive", "composition")
 DATA_KINDS = ("cmu", "interhuman", "interx")
@@ -85,7 +85,7 @@ def parse_data_spec(spec: str) -> tuple[str, Path]:
 
 
 def _load_pipeline(checkpoint, device: str):
-    from .pipeline import InterCMDMPipeline
+    from ..pipeline import InterCMDMPipeline
     return InterCMDMPipeline.from_checkpoint(checkpoint, device=resolve_device(device))
 
 
@@ -95,9 +95,9 @@ def load_vae_pipeline(checkpoint, device: str = "cpu"):
     by `train-vae`, and never loads the text encoder. Generation is not available from it."""
     from torch import nn
 
-    from .checkpoint import load_checkpoint, load_module_state, model_id
-    from .pipeline import InterCMDMPipeline
-    from .model.vae import TemporalVAE
+    from ..checkpoint import load_checkpoint, load_module_state, model_id
+    from ..pipeline import InterCMDMPipeline
+    from ..model.vae import TemporalVAE
     config, tensors, extra, folder = load_checkpoint(checkpoint)
     vae = TemporalVAE(config.vae)
     load_module_state(vae, tensors, "vae", folder)
@@ -122,7 +122,7 @@ def reconstruct(pipe, joints, features=None) -> np.ndarray:
     `T - 1` frames whose positions the features hold, `[..., T-1, 22, 3]` (frame t = input frame t;
     the last input frame exists in the features only as a velocity, and the padding is cut off).
     """
-    from . import features as feat
+    from ..motion import features as feat
     j = np.asarray(joints, dtype=np.float64)
     if j.ndim not in (3, 4) or j.shape[-2:] != (22, 3) or j.shape[-3] < 2:
         raise ValueError(f"joints: expected [T, 22, 3] or [2, T, 22, 3] with T >= 2, got {j.shape}")
@@ -143,7 +143,7 @@ def recon_diagnosis(ref, dec) -> dict:
     """Where the round-trip error comes from: the root trajectory (`root_m`, MPJPE of the pelvis) and
     the pose relative to the root (`pose_m`), and the `DIAGNOSIS_KEYS` statistics of `eval physics` on
     the data (`real`) and on the round trip (`recon`)."""
-    from .eval.physics import physics_stats
+    from .physics import physics_stats
     ref, dec = np.asarray(ref, np.float64), np.asarray(dec, np.float64)
     rel = lambda x: x - x[..., :1, :]                                       # noqa: E731
     stats = {k: physics_stats(x) for k, x in (("real", ref), ("recon", dec))}
@@ -188,8 +188,8 @@ def _recon_summary(items: list) -> dict:
 def recon_bvh(pipe, files, separate: bool = False, physics: bool = False) -> list:
     """Recon items for BVH files: two files = one pair canonicalised together (their shared world
     frame, cropped to the common frames), unless `separate`; otherwise every file on its own."""
-    from .data.bvh import load_bvh_joints
-    from .features import canonicalize_pair, canonicalize_single
+    from ..data.bvh import load_bvh_joints
+    from ..motion.features import canonicalize_pair, canonicalize_single
     files = [Path(f) for f in files]
     if len(files) > 2 and not separate:
         raise ValueError(f"--bvh: {len(files)} files; give 1 (single), 2 (a pair) or add --separate "
@@ -211,10 +211,10 @@ def recon_bvh(pipe, files, separate: bool = False, physics: bool = False) -> lis
 
 def _dataset(kind: str, root: Path, split: str | None, smplx_model=None, seq_frames: int | None = None):
     if kind == "interhuman":
-        from .data.interhuman import InterHumanDataset
+        from ..data.interhuman import InterHumanDataset
         return InterHumanDataset(root, split=split, **({"seq_frames": seq_frames} if seq_frames else {}))
     if kind == "interx":
-        from .data.interx import InterXDataset
+        from ..data.interx import InterXDataset
         return InterXDataset(root, split=split, smplx_model_path=smplx_model,
                              **({"seq_frames": seq_frames} if seq_frames else {}))
     raise ValueError(f"unknown dataset kind {kind!r}")
@@ -227,7 +227,7 @@ def recon_dataset(pipe, kind: str, root: Path, names=None, split: str | None = N
     wanted = None if not names else list(dict.fromkeys(names))
     items, available = [], []
     if kind == "cmu":
-        from .data import cmu
+        from ..data import cmu
         records, errors = [], []
         for what, loader in (("pairs", cmu.load_cmu_pairs), ("salsa", cmu.load_cmu_salsa),
                              ("singles", cmu.load_cmu_singles)):
@@ -305,7 +305,7 @@ class LongHorizonMotion:
         return M.long_horizon_metrics(self.joints, self.boundaries)
 
     def save_npz(self, path) -> None:
-        from .pipeline import Motion
+        from ..pipeline import Motion
         Motion(joints=self.joints, rotations=self.rotations, boundaries=list(self.boundaries),
                captions=list(self.captions), masks=list(self.masks)).save_npz(path)
 
@@ -334,7 +334,7 @@ def latent_rollout(pipe, timeline, *, steps=None, cfg_scale=None, seed: int = 0,
 
 
 def _one(timeline, i):
-    from .timeline import Timeline
+    from ..timeline import Timeline
     return Timeline([timeline.segments[i]])
 
 
@@ -368,7 +368,7 @@ def reencode_prefix(pipe, joints, prefix_frames: int):
     re-canonicalisation). The velocity of the last prefix frame needs the frame after it, which does
     not exist yet: it is extrapolated at constant velocity (`2 x[T-1] - x[T-2]`), so the n feature
     frames describe exactly joint frames T-n .. T-1 and the new segment continues at frame T."""
-    from . import features as feat
+    from ..motion import features as feat
     bf = pipe.block_frames
     j = np.asarray(joints, dtype=np.float64)
     n = (min(int(prefix_frames), j.shape[1]) // bf) * bf
@@ -388,7 +388,7 @@ def composition(pipe, timeline, *, steps=None, cfg_scale=None, seed: int = 0, ma
     as clean context (seed `seed + i`) is extended by the segment; the prefix and the segment's latents
     are decoded together (`decode_latents`, so the causal decoder sees the prefix) and the prefix frames
     are dropped."""
-    from .rollout import RolloutState
+    from ..sampling.rollout import RolloutState
     _check_timeline(timeline)
     if isinstance(prefix_blocks, bool) or not isinstance(prefix_blocks, int) or prefix_blocks < 1:
         raise ValueError(f"prefix_blocks: must be an integer >= 1, got {prefix_blocks!r}")
@@ -454,7 +454,7 @@ def generated_features(pipe, caption: str, frames: int, *, seed: int, steps=None
     InterGen feeds its evaluator: the decoder's own features, not recomputed from joints)."""
     import torch
 
-    from .timeline import Segment, Timeline
+    from ..timeline import Segment, Timeline
     bf = pipe.block_frames
     blocks = max(1, -(-int(frames) // bf))
     m = pipe.generate(Timeline([Segment(caption, blocks * bf / 30.0)]), seed=seed, steps=steps,
@@ -470,7 +470,7 @@ def t2m_inputs(pipe, dataset, *, limit=None, mm_texts: int = 100, mm_repeats: in
     """The arrays `evaluator.evaluate_t2m` takes: ground truth from `dataset` (a `PairDataset`, items
     `[2, seq, 262]`), one generation per ground-truth caption and length (seed `seed + i`), and
     `mm_repeats` generations for `mm_texts` captions drawn with `seed` (MultiModality)."""
-    from .data.interhuman import fit_length
+    from ..data.interhuman import fit_length
     n = len(dataset) if limit is None else min(int(limit), len(dataset))
     if n == 0:
         raise ValueError("dataset: no usable sequences")
@@ -533,7 +533,7 @@ def data_check_report(specs, *, split: str | None = None, smplx_model=None) -> d
         row = {"data": spec, "dataset": kind, "root": str(root)}
         try:
             if kind == "cmu":
-                from .data import cmu
+                from ..data import cmu
                 rep = cmu.data_check(root)
                 row["root"] = rep.pop("root")
                 row.update(rep)
@@ -654,8 +654,8 @@ def _set_window_hop(pipe, hop) -> None:
 
 @_sub("long-horizon", "Pos Disc, B/NB ratio and skating: latent rollout vs naive vs composition")
 def cmd_long_horizon(argv):
-    from .engine import PRECISIONS
-    from .model.masks import MASK_KINDS
+    from ..sampling.engine import PRECISIONS
+    from ..model.masks import MASK_KINDS
     p = argparse.ArgumentParser(prog="intercmdm eval long-horizon",
                                 description="Long-horizon metrics (paper Table 3) per strategy.")
     p.add_argument("--timeline", required=True, help="timeline JSON with at least 2 segments")
@@ -674,7 +674,7 @@ def cmd_long_horizon(argv):
                    help="the sampler's window_hop in blocks (default: the checkpoint's; 1 = hard crop)")
     _common(p)
     a = p.parse_args(argv)
-    from .timeline import load_timeline
+    from ..timeline import load_timeline
     timeline = load_timeline(a.timeline)
     _check_timeline(timeline)
     _save_dir(a.save_dir)
@@ -789,8 +789,8 @@ def physics_bvh_take(files) -> tuple:
     """`(name, joints [P, T, 22, 3])` for one BVH (one person) or two (a pair in one world frame, cut
     to their common frames), loaded by `data.bvh.load_bvh_joints` (bone map auto-detected, 30 fps,
     metres) and canonicalised as `eval recon` does (each person floored on its own lowest joint)."""
-    from .data.bvh import load_bvh_joints
-    from .features import canonicalize_pair, canonicalize_single
+    from ..data.bvh import load_bvh_joints
+    from ..motion.features import canonicalize_pair, canonicalize_single
     files = [Path(f) for f in files]
     if len(files) not in (1, 2):
         raise ValueError(f"--bvh: give one file (one person) or two (a pair), got {len(files)}")
@@ -807,7 +807,7 @@ def physics_bvh_take(files) -> tuple:
 
 def physics_take(name: str, joints, *, fps: float = 30.0, extra: dict | None = None) -> dict:
     """One take's row of `eval physics`: `{"name", **physics_stats(joints), **extra}`."""
-    from .eval.physics import physics_stats
+    from .physics import physics_stats
     return {"name": name, **physics_stats(joints, fps=fps), **(extra or {})}
 
 
@@ -815,7 +815,7 @@ def physics_cleaned(joints, fixed=()) -> tuple:
     """Run the clean-up pass (`motion.cleanup.cleanup_motion`, the config defaults, no model contact
     features) over a whole take; returns `(cleaned, {"mean_change_m", "max_change_m", "ms_per_frame"})`
     where the change is the distance every joint moved, over people, frames and joints."""
-    from .motion.cleanup import cleanup_motion
+    from ..motion.cleanup import cleanup_motion
     j = np.asarray(joints, dtype=np.float64)
     out, cu = cleanup_motion(j, fixed=fixed, return_pass=True)
     moved = np.linalg.norm(out - j, axis=-1)
@@ -824,7 +824,7 @@ def physics_cleaned(joints, fixed=()) -> tuple:
 
 
 def physics_report(takes: list) -> dict:
-    from .eval.physics import summarize
+    from .physics import summarize
     return {"takes": takes, "summary": summarize(takes)}
 
 
@@ -858,7 +858,7 @@ def cmd_physics(argv):
     _save_dir(a.save_dir)
     takes, info = [], {}
     if a.motion:
-        from .pipeline import Motion
+        from ..pipeline import Motion
         for f in a.motion:
             if not Path(f).is_file():
                 raise FileNotFoundError(f"--motion: {f} does not exist")
@@ -874,7 +874,7 @@ def cmd_physics(argv):
             joints, extra["cleanup"] = physics_cleaned(joints)
         takes.append(physics_take(name, joints, extra=extra))
     else:
-        from .timeline import load_timeline
+        from ..timeline import load_timeline
         timeline = load_timeline(a.timeline)
         pipe = _load_pipeline(a.checkpoint, a.device)
         _set_window_hop(pipe, a.window_hop)
@@ -915,8 +915,8 @@ def cmd_captions(argv):
     p.add_argument("--save-dir", default=None, help="also write every take's .npz here")
     _common(p)
     a = p.parse_args(argv)
-    from .eval.captions import CAPTION_SUITE, SUITE_SECONDS, caption_stats, run_checks
-    from .timeline import parse_timeline
+    from .captions import CAPTION_SUITE, SUITE_SECONDS, caption_stats, run_checks
+    from ..timeline import parse_timeline
     names = [e["name"] for e in CAPTION_SUITE]
     only = names if not a.only else [n.strip() for n in a.only.split(",") if n.strip()]
     unknown = [n for n in only if n not in names]

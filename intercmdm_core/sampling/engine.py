@@ -63,8 +63,8 @@ import os
 import torch
 import torch.nn.functional as F
 
-from .model.dit import apply_rope, person_text_bias
-from .model.masks import build_mask
+from ..model.dit import apply_rope, person_text_bias
+from ..model.masks import build_mask
 
 __all__ = ["StreamEngine", "CachedDenoiser", "physical_cores", "model_flops_per_token", "PRECISIONS"]
 

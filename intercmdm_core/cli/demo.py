@@ -43,10 +43,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli import _positive_int, command
-from .model.masks import MASK_KINDS
+from .main import _positive_int, command
+from ..model.masks import MASK_KINDS
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_TIMELINE = REPO_ROOT / "presets" / "timelines" / "demo.json"
 DEFAULT_RESOLUTION = (640, 360)
 VIDEO_STEP = 2           # MP4: every 2nd frame (15 fps)
@@ -327,8 +327,8 @@ def cmd_demo(argv):
     t_start = time.perf_counter()
 
     # -- every input is checked before anything slow happens
-    from .pipeline import InterCMDMPipeline
-    from .timeline import load_timeline
+    from ..pipeline import InterCMDMPipeline
+    from ..timeline import load_timeline
     timeline_path = _resolve_timeline(a.timeline)
     timeline = load_timeline(timeline_path)
     sc, ex = _import_blender()
@@ -342,7 +342,7 @@ def cmd_demo(argv):
     except OSError as exc:
         raise ValueError(f"--out: cannot create {out} ({exc.strerror})") from None
     if a.tiny:
-        from .config import InterCMDMConfig
+        from ..config import InterCMDMConfig
         pipe = InterCMDMPipeline.from_config(InterCMDMConfig.preset("tiny"), seed=0)
         source = "random tiny weights (--tiny)"
     else:

@@ -25,9 +25,9 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from .checkpoint import read_header
+from ..checkpoint import read_header
 from .sampler import Denoiser, SegmentSpec, sample_segment, uncond_text
-from .timeline import Segment, Timeline, caption_label
+from ..timeline import Segment, Timeline, caption_label
 
 STATE_VERSION = 1
 
