@@ -44,6 +44,7 @@ import resource
 import sys
 import time
 
+from ..resources import PRESETS_DIR
 from .main import command
 
 LAT_FRAMES = (90, 300)
@@ -326,8 +327,7 @@ def trained_quality(a, precisions: list) -> dict:
         return {"skipped": f"demo checkpoint unavailable: {exc}"}
     frames, steps = (24, min(a.steps, 4)) if a.quick else (96, None)
     tl = _timeline(frames, None)
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    long_tl = load_timeline(os.path.join(root, LONG_TIMELINE))
+    long_tl = load_timeline(PRESETS_DIR.parent / LONG_TIMELINE)
     if a.quick:
         from ..timeline import Timeline
         long_tl = Timeline(long_tl.segments[:2])

@@ -45,9 +45,10 @@ import numpy as np
 
 from .main import _positive_int, command
 from ..model.masks import MASK_KINDS
+from ..resources import PRESETS_DIR
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_TIMELINE = REPO_ROOT / "presets" / "timelines" / "demo.json"
+DEFAULT_TIMELINE = PRESETS_DIR / "timelines" / "demo.json"
 DEFAULT_RESOLUTION = (640, 360)
 VIDEO_STEP = 2           # MP4: every 2nd frame (15 fps)
 GIF_STEP = 3             # GIF: every 3rd frame (10 fps)
@@ -206,13 +207,13 @@ def _resolve_timeline(text: str | None) -> Path:
         return DEFAULT_TIMELINE
     p = Path(text).expanduser()
     if not p.exists() and not p.suffix:
-        preset = REPO_ROOT / "presets" / "timelines" / f"{text}.json"
+        preset = PRESETS_DIR / "timelines" / f"{text}.json"
         if preset.is_file():
             return preset
     if not p.is_file():
         raise FileNotFoundError(f"--timeline: no such file: {p}"
                                 + ("" if p.exists() else f" (shipped timelines: "
-                                   f"{', '.join(sorted(q.stem for q in (REPO_ROOT / 'presets' / 'timelines').glob('*.json')))})"))
+                                   f"{', '.join(sorted(q.stem for q in (PRESETS_DIR / 'timelines').glob('*.json')))})"))
     return p
 
 

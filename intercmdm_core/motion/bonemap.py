@@ -43,10 +43,11 @@ import re
 import sys
 from pathlib import Path
 
+from ..resources import PRESETS_DIR
 from .skeleton import JOINT_NAMES
 
 #: the presets shipped with the project (read-only for ``save_bone_map``)
-BONE_MAP_DIR = Path(__file__).resolve().parents[2] / "presets" / "bone_maps"
+BONE_MAP_DIR = PRESETS_DIR / "bone_maps"
 #: environment variable naming the user preset folder
 USER_DIR_ENV = "INTERCMDM_BONE_MAPS"
 
