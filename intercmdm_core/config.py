@@ -138,6 +138,9 @@ class TrainConfig:
     # over the joint pairs of the two people closer than `distance_far` metres in the truth. 0: off.
     distance_weight: float = 0.0
     distance_far: float = 1.0
+    # DiT: put every training crop with person 2 on person 1's left at its first frame (the mirror image
+    # where it is not; train.side_canonical), so that a take's first block need not choose a side
+    canonical_side: bool = False
     seq_frames: int = 300          # clip or pad (InterHuman 300, Inter-X 156)
     lr: float = 1e-4
     batch_size: int = 64

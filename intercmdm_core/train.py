@@ -35,7 +35,7 @@ from .checkpoint import (CheckpointError, load_checkpoint, load_module_state, pr
 from .cli.main import command, resolve_device
 from .config import FRAMES_PER_LATENT, InterCMDMConfig
 from .model.dit import DSCausalDiT
-from .motion.features import POS, mirror_features, turn_features
+from .motion.features import POS, facing_direction, mirror_features, turn_features
 from .sampling.flow import blockwise_fm_loss
 from .model.vae import FeatureNormalizer, TemporalVAE
 from .motion.bodies import TORSO_JOINTS, TORSO_NEAR_M
@@ -449,16 +449,43 @@ def latent_scale(vae: TemporalVAE, seqs: list[np.ndarray], device: str) -> float
 
 
 @torch.no_grad()
+def partner_side(crop: np.ndarray) -> float:
+    """Where person 2 stands beside person 1 at the first frame of `crop` ([2, F, 262] features): the
+    offset of person 2's pelvis along person 1's left (metres; > 0: on person 1's left, < 0: right)."""
+    j = np.asarray(crop[:, 0, POS], dtype=np.float64).reshape(2, 22, 3)
+    f = facing_direction(j[0])
+    d = j[1, 0] - j[0, 0]
+    return float(d[0] * f[2] - d[2] * f[0])        # a body whose left is at +X faces +Z
+
+
+def side_canonical(crop: np.ndarray) -> np.ndarray:
+    """`crop` with person 2 on person 1's left at its first frame: the mirror image where it was on the
+    right (`train.canonical_side`). Mirroring is a symmetry of the data, so this loses nothing; what it
+    removes is the choice of side, which the first block of a take must otherwise make from noise."""
+    return mirror_features(crop).astype(crop.dtype) if partner_side(crop) < 0 else crop
+
+
 def encode_examples(vae: TemporalVAE, examples: list[Example], scale: float, seq_frames: int,
-                    block_frames: int, device: str, *, yaws: int = 1, mirror: bool = False, seed: int = 0):
+                    block_frames: int, device: str, *, yaws: int = 1, mirror: bool = False, seed: int = 0,
+                    canonical_side: bool = False):
     """VAE-encode every example (and its augmented copies) once: latents [N, 2, T', d_z] (DiT space),
-    token masks [N, T'] (False = padding), captions, forced kinds, and the Example of each latent."""
+    token masks [N, T'] (False = padding), captions, forced kinds, the Example of each latent, and the
+    latents of the swapped pair (person 2 as person 1), or None.
+
+    canonical_side (`train.canonical_side`): every crop is put with person 2 on person 1's left at its
+    first frame (`side_canonical`), and so is its swapped pair, which the loss then uses instead of
+    flipping the latents (a swap of a side-by-side pair changes the side). Mirrored copies are then
+    the same crops again, so `mirror` adds nothing and is skipped."""
     rng = np.random.default_rng(seed)
     frames = (seq_frames // block_frames) * block_frames
-    lats, masks, caps, kinds, meta = [], [], [], [], []
+    lats, masks, caps, kinds, meta, swapped = [], [], [], [], [], []
+
+    def encode(crop):
+        x = vae.normalizer.normalize(torch.as_tensor(np.ascontiguousarray(crop), dtype=torch.float32, device=device))
+        return (vae.encode(x)[0] / scale).cpu()
     for ex in examples:
         variants = [ex.features]
-        if mirror:
+        if mirror and not canonical_side:
             variants.append(mirror_features(ex.features).astype(np.float32))
         aug = []
         for v in variants:
@@ -472,16 +499,19 @@ def encode_examples(vae: TemporalVAE, examples: list[Example], scale: float, seq
                 valid = crop.shape[1]
                 if valid < frames:
                     crop = np.concatenate([crop, np.repeat(crop[:, -1:], frames - valid, 1)], 1)
-                x = vae.normalizer.normalize(torch.as_tensor(crop, dtype=torch.float32, device=device))
-                mu, _ = vae.encode(x)
-                lats.append((mu / scale).cpu())
+                if canonical_side:
+                    lats.append(encode(side_canonical(crop)))
+                    swapped.append(encode(side_canonical(crop[::-1])))
+                else:
+                    lats.append(encode(crop))
                 tm = torch.zeros(frames // FRAMES_PER_LATENT, dtype=torch.bool)
                 tm[: math.ceil(valid / FRAMES_PER_LATENT)] = True
                 masks.append(tm)
                 caps.append(ex.caption)
                 kinds.append(ex.forced_kind)
                 meta.append(ex)
-    return torch.stack(lats), torch.stack(masks), caps, kinds, meta
+    return (torch.stack(lats), torch.stack(masks), caps, kinds, meta,
+            torch.stack(swapped) if canonical_side else None)
 
 
 def decode_implied(vae: TemporalVAE, info: dict, scale: float, block_size: int) -> tuple:
@@ -595,8 +625,9 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         raise ValueError(f"train.distance_weight must not be negative, got {tc.distance_weight}")
     if not tc.distance_far > 0:
         raise ValueError(f"train.distance_far must be positive, got {tc.distance_far}")
-    lat, tmask, caps, kinds, meta = encode_examples(vae, examples, scale, tc.seq_frames, cfg.block_frames,
-                                                    device, yaws=yaws, mirror=mirror, seed=seed)
+    lat, tmask, caps, kinds, meta, lat_swapped = encode_examples(
+        vae, examples, scale, tc.seq_frames, cfg.block_frames, device, yaws=yaws, mirror=mirror, seed=seed,
+        canonical_side=tc.canonical_side)
     enc = text_encoder or build_text_encoder(cfg.text)
     # captions: the shared one, and each person's own (the shared one where the data says nothing)
     own1 = [ex.caption1 or c for ex, c in zip(meta, caps)]
@@ -656,7 +687,8 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
                                                  cond_dropout=cfg.dit.cond_dropout, token_mask=tmask[idx].to(device),
                                                  forced_kind="independent" if use_indep else None,
                                                  global_batch=batch, rank_slice=sl, reduction="sum",
-                                                 ordered=ordered[idx].to(device), return_info=True)
+                                                 ordered=ordered[idx].to(device), return_info=True,
+                                                 z0_swapped=None if lat_swapped is None else lat_swapped[idx].to(device))
         n_all = dd.all_sum(count.detach())
         loss = total * dd.world / n_all
         intrusion = distance = None

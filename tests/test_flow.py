@@ -75,6 +75,21 @@ def test_swap_exchanges_the_people():
     assert float(seen["z"][:, 1].mean()) > float(seen["z"][:, 0].mean())
 
 
+def test_swap_uses_the_given_swapped_pair():
+    """z0_swapped (train.canonical_side): a drawn swap takes the given pair instead of z0.flip(1)."""
+    m = _model()
+    z0, other = torch.randn(4, 2, 6, 16), torch.randn(4, 2, 6, 16)
+    text, tm = torch.randn(4, 4, 16), torch.ones(4, 4, dtype=torch.bool)
+    for p, want in ((1.0, other), (0.0, z0)):
+        g = torch.Generator().manual_seed(0)
+        _, info = blockwise_fm_loss(m, z0, text, tm, g, TrainConfig(swap_prob=p), cond_dropout=0.0,
+                                    return_info=True, z0_swapped=other)
+        assert torch.equal(info["z0"], want)
+    with pytest.raises(ValueError, match="z0_swapped"):
+        blockwise_fm_loss(m, z0, text, tm, torch.Generator().manual_seed(0), TrainConfig(), cond_dropout=0.0,
+                          z0_swapped=other[:, :, :3])
+
+
 def test_padding_tokens_do_not_count():
     m = _model()
     z0 = torch.randn(2, 2, 6, 16)

@@ -300,6 +300,31 @@ def test_pair_distance_term_is_two_sided_and_counts_only_close_pairs():
     assert term(_bodies(0.5), truth, mask=torch.zeros(1, 3, dtype=torch.bool))[0].item() == 0.0
 
 
+def _pair_crop(side):
+    """Features [2, 12, 262] of two T-posed bodies facing +Z, person 2 `side` metres to person 1's left."""
+    from intercmdm_core.motion.skeleton import REST_OFFSETS, PARENTS
+    rest = np.zeros((22, 3))
+    for k in range(1, 22):
+        rest[k] = rest[PARENTS[k]] + np.asarray(REST_OFFSETS[k])
+    f = np.zeros((2, 12, 262), dtype=np.float32)
+    f[0, :, :66] = rest.reshape(66)
+    f[1, :, :66] = (rest + np.array([side, 0.0, 0.3])).reshape(66)
+    return f
+
+
+def test_side_canonical_puts_person_2_on_the_left():
+    from intercmdm_core.train import partner_side, side_canonical
+    from intercmdm_core.motion.features import mirror_features
+    left, right = _pair_crop(0.8), _pair_crop(-0.8)
+    assert partner_side(left) == pytest.approx(0.8) and partner_side(right) == pytest.approx(-0.8)
+    assert side_canonical(left) is left                                      # already on the left: kept
+    fixed = side_canonical(right)
+    assert np.array_equal(fixed, mirror_features(right)) and partner_side(fixed) == pytest.approx(0.8)
+    # side by side, the swap changes the side: person 1 is on person 2's right
+    assert partner_side(left[::-1]) == pytest.approx(-0.8)
+    assert partner_side(side_canonical(left[::-1])) == pytest.approx(0.8)
+
+
 def test_dit_training_with_the_intrusion_term(tmp_path):
     """train.intrusion_weight > 0: the term is logged and the run trains; a negative weight is refused."""
     pairs = synthetic_features(4, frames=48)
@@ -311,6 +336,10 @@ def test_dit_training_with_the_intrusion_term(tmp_path):
               progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))
     log = read_log(out)
     assert all("intrusion" in r and np.isfinite(r["intrusion"]) for r in log)
+    side_out = tmp_path / "dit_side"
+    train_dit(tiny_cfg(canonical_side=True), str(vae_out / "final"), exs, side_out, steps=2, log_every=1,
+              progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0), mirror=True)
+    assert all(np.isfinite(r["loss"]) for r in read_log(side_out))
     dist_out = tmp_path / "dit_distance"
     train_dit(tiny_cfg(distance_weight=0.01), str(vae_out / "final"), exs, dist_out,
               steps=2, log_every=1, progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))

@@ -69,14 +69,16 @@ def blockwise_fm_loss(model, z0: torch.Tensor, text: torch.Tensor, text_mask: to
                       token_mask: torch.Tensor | None = None, forced_kind: str | None = None,
                       return_info: bool = False, global_batch: int | None = None,
                       rank_slice: slice | None = None, reduction: str = "mean",
-                      ordered: torch.Tensor | None = None):
+                      ordered: torch.Tensor | None = None, z0_swapped: torch.Tensor | None = None):
     """One training loss of the block-wise objective.
 
     z0: clean latents [b, 2, T', d_z] (T' a multiple of the block size); text [b, L, d_text] and
     text_mask [b, L] (one caption for both), or [b, 2, L, d_text] and [b, 2, L] (a caption per
     person, swapped along with the people); token_mask optional bool [b, T'] (False = padding,
     excluded from the loss); ordered optional bool [b]: examples whose person 1 is the real leader
-    (salsa's lead), never swapped when the leader-follower mask is drawn.
+    (salsa's lead), never swapped when the leader-follower mask is drawn; z0_swapped optional, like z0:
+    the latents of each swapped pair (person 2 as person 1), used instead of `z0.flip(1)` where a swap
+    is drawn (`train.canonical_side`: the swapped pair is mirrored to keep its side).
     One mask is drawn per step (masks are [2T', 2T'], shared by the batch). With `global_batch` and
     `rank_slice`, the randomness is drawn for the global batch and this call uses its slice (z0 and
     the rest are the local slice). reduction="mean" returns the mean squared velocity error;
@@ -98,7 +100,10 @@ def blockwise_fm_loss(model, z0: torch.Tensor, text: torch.Tensor, text_mask: to
         raise ValueError(f"rank_slice: selects {swap.shape[0]} examples but z0 holds {b}")
     if ordered is not None and rand["mask"].kind == "leader_follower":
         swap = swap & ~ordered.to(dev)
-    z0 = torch.where(swap[:, None, None, None], z0.flip(1), z0)       # random swap of the two people
+    if z0_swapped is not None and z0_swapped.shape != z0.shape:
+        raise ValueError(f"z0_swapped: shape {tuple(z0_swapped.shape)} differs from z0's {tuple(z0.shape)}")
+    flipped = z0.flip(1) if z0_swapped is None else z0_swapped
+    z0 = torch.where(swap[:, None, None, None], flipped, z0)          # random swap of the two people
     if text.dim() == 4:
         text = torch.where(swap[:, None, None, None], text.flip(1), text)
         text_mask = torch.where(swap[:, None, None], text_mask.flip(1), text_mask)
