@@ -333,6 +333,7 @@ class INTERCMDM_PT_settings(_Base, Panel):
         sub.enabled = not props.random_seed
         sub.prop(props, "seed", text="")
         row.prop(props, "random_seed", toggle=True)
+        layout.prop(props, "start_candidates")
         layout.prop(props, "checkpoint")
         if not props.checkpoint:
             layout.label(text="Empty: the bundled demo checkpoint", icon="INFO")

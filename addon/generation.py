@@ -206,7 +206,8 @@ def plan_job(context, kind: str) -> Plan:
     request = {"cmd": kind, "timeline": {"segments": [timeline_io.segment_to_dict(s) for s in segs]},
                "checkpoint": checkpoint, "steps": int(props.steps), "cfg_scale": float(props.cfg_scale),
                "seed": seed, "device": getattr(prefs, "device", "auto") if prefs else "auto",
-               "cleanup": bool(getattr(props, "cleanup", True))}
+               "cleanup": bool(getattr(props, "cleanup", True)),
+               "start_candidates": int(getattr(props, "start_candidates", 8))}
     worker_args = []
     if prefs is not None and prefs.threads > 0:
         worker_args += ["--threads", str(prefs.threads)]

@@ -142,6 +142,10 @@ class INTERCMDM_PG_scene(PropertyGroup):
     cfg_scale: FloatProperty(name="CFG scale", description="Classifier-free guidance scale (1: none)",
                              default=2.0, min=0.0, soft_max=6.0, max=20.0)
     seed: IntProperty(name="Seed", description="Random seed of the noise", default=0, min=0)
+    start_candidates: IntProperty(name="Start draws", default=8, min=1, max=16,
+                                  description="A new take draws its first block (which decides where the two "
+                                  "people start) up to this many times and keeps the first where neither body "
+                                  "is inside the other (1: the seed's own draw, always)")
     random_seed: BoolProperty(name="Random", default=False,
                               description="Draw a new seed for every Generate (the seed used is kept with the take)")
     checkpoint: StringProperty(name="Checkpoint", subtype="DIR_PATH", default="",

@@ -107,6 +107,12 @@ class SamplerConfig:
     # once per block (docs/ENGINE.md, "The window"). A config without the field gets this default.
     window_hop: int = 10
     shift: float = 1.0            # time-shift of the flow schedule (1 = uniform steps)
+    # a new take draws its first block (the only one without context, which decides where the two
+    # people start) from up to this many noises and keeps the first whose bodies are not inside each
+    # other over the first start_blocks blocks (sampling/start.py); 1 = off. A seed whose own start
+    # is clean is unchanged.
+    start_candidates: int = 8
+    start_blocks: int = 6
 
     @classmethod
     def base(cls) -> "SamplerConfig":
@@ -240,6 +246,13 @@ class InterCMDMConfig:
         if not isinstance(hop, int) or isinstance(hop, bool) or not 1 <= hop <= win:
             raise ValueError(f"config: sampler.window_hop must be a whole number from 1 to "
                              f"sampler.window_blocks ({win}), got {hop!r}")
+        sc = self.sampler.start_candidates
+        if not isinstance(sc, int) or isinstance(sc, bool) or not 1 <= sc <= 64:
+            raise ValueError(f"config: sampler.start_candidates must be a whole number from 1 to 64, got {sc!r}")
+        sb = self.sampler.start_blocks
+        if not isinstance(sb, int) or isinstance(sb, bool) or not 1 <= sb <= self.sampler.window_blocks:
+            raise ValueError(f"config: sampler.start_blocks must be a whole number from 1 to "
+                             f"sampler.window_blocks ({self.sampler.window_blocks}), got {sb!r}")
 
     @property
     def block_frames(self) -> int:

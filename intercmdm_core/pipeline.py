@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from .motion import features as feat
+from .motion.bodies import joint_in_torso
 from .checkpoint import (CheckpointError, load_checkpoint, load_module_state, model_id, prefixed,
                          save_checkpoint)
 from .config import FPS, FRAMES_PER_LATENT, InterCMDMConfig
@@ -164,6 +165,15 @@ class InterCMDMPipeline:
         joints, rots = feat.decode(f.double().cpu().numpy())
         return joints[..., :-1, :, :], rots[..., :-1, :, :, :]
 
+    @torch.no_grad()
+    def start_score(self, latents: torch.Tensor) -> float:
+        """The start selection's score of a take's first blocks (DiT-space latents [2, n*B, d_z]): the
+        number of their decoded frames where a joint of one person is inside the other's torso
+        (`motion.bodies.joint_in_torso`, the statistic of `eval physics`); 0 = the bodies stand clear.
+        The decoder is causal, so the blocks decoded alone are what the take's decoder makes of them."""
+        joints, _ = self.decode_latents(latents)
+        return float(joint_in_torso(joints).sum())
+
     # -- the main job -----------------------------------------------------------------------------
     @torch.no_grad()
     def generate(self, timeline: Timeline, *, steps: int | None = None, cfg_scale: float | None = None,
@@ -171,7 +181,8 @@ class InterCMDMPipeline:
                  observed: np.ndarray | None = None, observed_person: int = 1,
                  state: RolloutState | None = None, on_block: Callable | None = None,
                  on_progress: Callable | None = None, should_cancel: Callable | None = None,
-                 engine: Callable | None = None, cached: bool = True, cleanup: bool | None = None) -> Motion:
+                 engine: Callable | None = None, cached: bool = True, cleanup: bool | None = None,
+                 start_candidates: int | None = None) -> Motion:
         """Generate (or, with `state`, extend) a take. See the module docstring of `sampling/rollout.py`
         for the semantics; `observed` [T, 22, 3] world joints selects reaction mode (the other person is
         the reactor). A segment may give each person its own caption (`text1`, `text2`; see
@@ -190,6 +201,11 @@ class InterCMDMPipeline:
         state in `state.meta["cleanup"]` holds nothing back, and Extend continues it (blending the seam).
         In reaction mode the observed person is never changed. Only joints are cleaned; `rotations`
         stay the decoder's.
+        start_candidates: a new take draws its first block from up to this many noises and keeps the
+        first whose decoded bodies are not inside each other over its first `sampler.start_blocks`
+        blocks (`start_score`; `sampling/start.py`); default the config's `sampler.start_candidates`
+        (8), 1 = off. Not in reaction mode or Extend.
+        The choice is kept in `motion.state.meta["start"]`.
         Raises GenerationCancelled (with the blocks done so far delivered) and ValueError for bad input.
         """
         sc = self.config.sampler
@@ -203,6 +219,9 @@ class InterCMDMPipeline:
             raise ValueError(f"cfg_scale: must be a non-negative number, got {cfg_scale}")
         if observed_person not in (1, 2):
             raise ValueError(f"observed_person: must be 1 or 2, got {observed_person}")
+        start_candidates = sc.start_candidates if start_candidates is None else start_candidates
+        if isinstance(start_candidates, bool) or not isinstance(start_candidates, int) or not 1 <= start_candidates <= 64:
+            raise ValueError(f"start_candidates: must be a whole number from 1 to 64, got {start_candidates!r}")
         bs = self.config.dit.block_size
         obs_latents, transform = None, None
         if state is not None:
@@ -268,7 +287,9 @@ class InterCMDMPipeline:
                              seed=seed, shift=sc.shift,
                              mask=mask, delta=delta, reactor=reactor, state=state, observed=obs_latents,
                              observed_person=observed_person, model_id=self.model_id, denoiser_factory=engine,
-                             on_block=block_cb, on_step=on_progress, should_cancel=should_cancel)
+                             on_block=block_cb, on_step=on_progress, should_cancel=should_cancel,
+                             start_candidates=start_candidates, score_start=self.start_score,
+                             start_blocks=sc.start_blocks)
             except GenerationCancelled:
                 flush()                            # the blocks done so far are all delivered
                 raise

@@ -33,7 +33,7 @@ TINY_CHECKPOINT = "builtin:tiny"   # a random-weight tiny model (tests); null/""
 
 _GEN_KEYS = {"cmd", "id", "timeline", "checkpoint", "device", "steps", "cfg_scale", "seed", "mask", "delta",
              "reactor", "observed", "observed_path", "observed_person", "state", "state_path", "out",
-             "state_out", "block_joints", "precision", "cleanup"}
+             "state_out", "block_joints", "precision", "cleanup", "start_candidates"}
 
 
 class RequestError(ValueError):
@@ -231,7 +231,7 @@ class Worker:
                       reactor=_opt_int(req, "reactor"), observed=observed, observed_person=observed_person,
                       state=state, on_block=on_block, on_progress=on_progress,
                       should_cancel=self._cancel.is_set, engine=pipe.engine(precision),
-                      cleanup=_opt_bool(req, "cleanup"))
+                      cleanup=_opt_bool(req, "cleanup"), start_candidates=_opt_int(req, "start_candidates"))
         motion = pipe.generate(timeline, **kwargs)
         if self._cancel.is_set():
             raise pipeline.GenerationCancelled("cancelled")
@@ -247,6 +247,9 @@ class Worker:
             "captions2": [str(c) for c in list(motion.captions2)],
             "masks": [str(m) for m in list(motion.masks)],
         }
+        start = motion.state.meta.get("start")
+        if start is not None and req.get("cmd") == "generate":
+            done["start_variant"] = int(start["variant"])
         if req.get("out"):
             out = Path(req["out"])
             out.parent.mkdir(parents=True, exist_ok=True)

@@ -273,3 +273,15 @@ def test_caption_per_person_through_the_protocol(worker):
     assert b["event"] == "done", b
     assert b["captions1"] == ["stand", "one person squats", "stand"]
     assert b["captions2"] == ["stand", "the other walks forward", "the other waves"]
+
+
+def test_start_candidates_through_the_protocol(worker):
+    """`start_candidates` reaches the pipeline: off (1), no choice is reported; on, `done` says which
+    draw of the first block the take kept; a wrong type is a bad request."""
+    req = {"cmd": "generate", "steps": 2, "seed": 1, "timeline": SEG[:1], "block_joints": False}
+    off = run_job(worker, {**req, "id": "s1", "start_candidates": 1})[-1]
+    assert off["event"] == "done" and "start_variant" not in off, off
+    on = run_job(worker, {**req, "id": "s2", "start_candidates": 3})[-1]
+    assert on["event"] == "done" and on["start_variant"] in (0, 1, 2), on
+    bad = run_job(worker, {**req, "id": "s3", "start_candidates": "many"})[-1]
+    assert bad["event"] == "error" and bad["code"] == "bad_request", bad

@@ -260,7 +260,10 @@ def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1):
             torch.cuda.reset_peak_memory_stats()
         c0 = time.process_time()
         t0[0] = time.perf_counter()
-        motion = pipe.generate(timeline, steps=steps, seed=seed, engine=engine, on_block=on_block)
+        # the engine alone: the start selection (sampling/start.py) adds up to start_candidates draws of
+        # the first blocks before the take, depending on the seed; docs/ENGINE.md gives its cost
+        motion = pipe.generate(timeline, steps=steps, seed=seed, engine=engine, on_block=on_block,
+                               start_candidates=1)
         if cuda:
             torch.cuda.synchronize()
         total = time.perf_counter() - t0[0]
@@ -349,8 +352,8 @@ def _trained_runs(pipe, precisions, tl, long_tl, steps, out, ref):
     from ..eval.metrics import bnb_ratio
     for p in precisions:
         eng = pipe.engine(p)
-        j = pipe.generate(tl, steps=steps, seed=0, engine=eng).joints
-        lm = pipe.generate(long_tl, steps=steps, seed=0, engine=eng)
+        j = pipe.generate(tl, steps=steps, seed=0, engine=eng, start_candidates=1).joints
+        lm = pipe.generate(long_tl, steps=steps, seed=0, engine=eng, start_candidates=1)
         row = {"bnb_ratio": round(float(bnb_ratio(lm.joints, lm.boundaries)), 4)}
         if p == "fp32":
             ref.update(j=j, bnb=row["bnb_ratio"])
@@ -458,7 +461,7 @@ def bench_preset(name: str, a) -> dict:
     res["bf16_prepacked"] = bool(engines["bf16"].prepacked) if "bf16" in engines else None
     # warm-up (levels, RoPE tables, allocator)
     for eng in engines.values():
-        pipe.generate(_timeline(24, None), steps=min(steps, 4), engine=eng)
+        pipe.generate(_timeline(24, None), steps=min(steps, 4), engine=eng, start_candidates=1)
     if a.threads == "auto" and a.device == "cpu":
         _log(f"  {name}: threads by measurement (1 vs {a.threads_n})")
         res["threads"] = choose_threads(pipe, engines["fp32"], steps, frames=24 if quick else 60,
@@ -564,7 +567,7 @@ def bench_preset(name: str, a) -> dict:
         from torch.profiler import profile
         eng = engines[best_label]
         with profile() as prof:
-            pipe.generate(_timeline(lat_frames[0], None), steps=steps, engine=eng)
+            pipe.generate(_timeline(lat_frames[0], None), steps=steps, engine=eng, start_candidates=1)
         rows = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)[:12]
         tot = sum(e.self_cpu_time_total for e in prof.key_averages())
         res["profile_top_ops"] = [{"op": e.key, "self_ms": round(e.self_cpu_time_total / 1000, 1),
@@ -623,7 +626,7 @@ def _scaling_child(name: str, a, cfg, scale_frames, seg) -> dict:
     randomize(pipe.dit, 0)
     torch.set_num_threads(a.threads_n)
     eng = StreamEngine(pipe.dit, threads=a.threads_n, precision=a.precision)
-    pipe.generate(_timeline(24, None), steps=min(a.steps, 4), engine=eng)
+    pipe.generate(_timeline(24, None), steps=min(a.steps, 4), engine=eng, start_candidates=1)
     scaling = {}
     for f in scale_frames:
         _log(f"  {name}: {f} frames in segments of {seg}, cached {a.precision} (own process)")

@@ -48,6 +48,9 @@ def add_generate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu, cuda, or auto")
     p.add_argument("--no-cleanup", action="store_true",
                    help="skip the physical clean-up pass (feet, floor, rigid limbs, no body inside the other)")
+    p.add_argument("--start-candidates", type=_positive_int, default=None,
+                   help="draw a new take's first block from up to N noises and keep the first whose bodies "
+                   "stand clear of each other (default: the checkpoint's, 8; 1 = off)")
 
 
 def resolve_device(name: str) -> str:
@@ -104,13 +107,17 @@ def cmd_generate(argv):
     motion = pipe.generate(timeline, steps=a.steps, cfg_scale=a.cfg, seed=a.seed, mask=a.mask,
                            delta=a.delta, reactor=a.reactor, observed=observed,
                            observed_person=a.observed_person, state=state, on_progress=progress,
-                           cleanup=False if a.no_cleanup else None)
+                           cleanup=False if a.no_cleanup else None, start_candidates=a.start_candidates)
     bar.close()
     motion.save_npz(out)
     if a.state_out:
         motion.state.save(a.state_out)
+    start = motion.state.meta.get("start") if motion.state is not None else None
+    note = ""
+    if start and start["variant"]:
+        note = f"; first block: noise variant {start['variant']} (the seed's own put the bodies inside each other)"
     print(f"wrote {out}: {motion.num_frames} frames ({motion.num_frames / motion.fps:.1f} s), "
-          f"{len(timeline.segments)} segment(s), {time.time() - t0:.1f} s")
+          f"{len(timeline.segments)} segment(s), {time.time() - t0:.1f} s{note}")
     return 0
 
 

@@ -106,7 +106,8 @@ def load_vae_pipeline(checkpoint, device: str = "cpu"):
 
 
 def _model_info(pipe) -> dict:
-    return {"checkpoint": pipe.source, "model_id": pipe.model_id}
+    return {"checkpoint": pipe.source, "model_id": pipe.model_id,
+            "start_candidates": pipe.config.sampler.start_candidates}
 
 
 # ================================================================================================
@@ -652,6 +653,13 @@ def _set_window_hop(pipe, hop) -> None:
         pipe.config.validate()
 
 
+def _set_start_candidates(pipe, n) -> None:
+    """--start-candidates: override the checkpoint's sampler.start_candidates (1 = no start selection)."""
+    if n is not None:
+        pipe.config.sampler.start_candidates = int(n)
+        pipe.config.validate()
+
+
 @_sub("long-horizon", "Pos Disc, B/NB ratio and skating: latent rollout vs naive vs composition")
 def cmd_long_horizon(argv):
     from ..sampling.engine import PRECISIONS
@@ -672,6 +680,9 @@ def cmd_long_horizon(argv):
                    help="the streaming engine's weight format (fp32 exact; bf16, fp16, int8 reduced)")
     p.add_argument("--window-hop", type=_positive_int, default=None,
                    help="the sampler's window_hop in blocks (default: the checkpoint's; 1 = hard crop)")
+    p.add_argument("--start-candidates", type=_positive_int, default=None,
+                   help="draw a take's first block from up to N noises, keep the first whose bodies stand "
+                   "clear (default: the checkpoint's, 8; 1 = off)")
     _common(p)
     a = p.parse_args(argv)
     from ..timeline import load_timeline
@@ -682,6 +693,7 @@ def cmd_long_horizon(argv):
     pipe = _load_pipeline(a.checkpoint, a.device)
     pipe.precision = a.precision
     _set_window_hop(pipe, a.window_hop)
+    _set_start_candidates(pipe, a.start_candidates)
     out = long_horizon_report(pipe, timeline, strategies, seed=a.seed, steps=a.steps, cfg_scale=a.cfg,
                               mask=a.mask, prefix_blocks=a.prefix_blocks, save_dir=a.save_dir)
     out["timeline"] = str(a.timeline)
@@ -847,6 +859,9 @@ def cmd_physics(argv):
                    help="--motion/--bvh: run the clean-up pass first, and report how far it moved the joints")
     p.add_argument("--window-hop", type=_positive_int, default=None,
                    help="--generate: the sampler's window_hop in blocks (default: the checkpoint's)")
+    p.add_argument("--start-candidates", type=_positive_int, default=None,
+                   help="--generate: draw a take's first block from up to N noises, keep the first whose bodies stand "
+                   "clear (default: the checkpoint's, 8; 1 = off)")
     _common(p)
     a = p.parse_args(argv)
     if not a.generate and (a.timeline or a.save_dir or a.no_cleanup):
@@ -878,12 +893,15 @@ def cmd_physics(argv):
         timeline = load_timeline(a.timeline)
         pipe = _load_pipeline(a.checkpoint, a.device)
         _set_window_hop(pipe, a.window_hop)
+        _set_start_candidates(pipe, a.start_candidates)
         info = {**_model_info(pipe), "timeline": str(a.timeline), "cleanup": not a.no_cleanup,
                 "window_hop": pipe.config.sampler.window_hop}
         for seed in range(a.seed, a.seed + a.seeds):
             m = pipe.generate(timeline, seed=seed, steps=a.steps, cfg_scale=a.cfg, cleanup=not a.no_cleanup)
             name = f"{Path(a.timeline).stem}_s{seed}"
             extra = {"seed": seed}
+            if "start" in m.state.meta:
+                extra["start_variant"] = m.state.meta["start"]["variant"]
             if m.cleanup:
                 extra["cleanup"] = {"ms_per_frame": m.cleanup["ms_per_frame"]}
             if a.save_dir is not None:
@@ -913,6 +931,9 @@ def cmd_captions(argv):
     p.add_argument("--no-cleanup", action="store_true", help="measure the raw model (no clean-up pass)")
     p.add_argument("--only", default=None, help="comma-separated suite names (default: all)")
     p.add_argument("--save-dir", default=None, help="also write every take's .npz here")
+    p.add_argument("--start-candidates", type=_positive_int, default=None,
+                   help="draw a take's first block from up to N noises, keep the first whose bodies stand "
+                   "clear (default: the checkpoint's, 8; 1 = off)")
     _common(p)
     a = p.parse_args(argv)
     from .captions import CAPTION_SUITE, SUITE_SECONDS, caption_stats, run_checks
@@ -924,6 +945,7 @@ def cmd_captions(argv):
         raise ValueError(f"--only: unknown suite name(s) {', '.join(unknown)}; choose from {', '.join(names)}")
     _save_dir(a.save_dir)
     pipe = _load_pipeline(a.checkpoint, a.device)
+    _set_start_candidates(pipe, a.start_candidates)
     takes = []
     for entry in CAPTION_SUITE:
         if entry["name"] not in only:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..motion.bodies import (BODY_CAPSULES, TORSO_JOINTS, TORSO_NEAR_M, capsule_overlaps)
+from ..motion.bodies import BODY_CAPSULES, capsule_overlaps, joint_in_torso
 from ..motion.skeleton import FOOT_JOINTS, NUM_JOINTS, PARENTS
 
 FPS = 30
@@ -86,16 +86,6 @@ def body_overlap_depth(j: np.ndarray) -> np.ndarray:
     other (hands excluded), ``[T]``."""
     depth, _, _ = capsule_overlaps(j[0], j[1], BODY_CAPSULES, BODY_CAPSULES)
     return np.maximum(depth.reshape(depth.shape[0], -1).max(-1), 0.0)
-
-
-def joint_in_torso(j: np.ndarray, near: float = TORSO_NEAR_M) -> np.ndarray:
-    """Per frame, whether any joint of one person is within ``near`` (0.10 m) of a torso joint (0, 3,
-    6, 9, 12) of the other, bool ``[T]``."""
-    out = np.zeros(j.shape[1], dtype=bool)
-    for p in (0, 1):
-        d = np.linalg.norm(j[p][:, :, None, :] - j[1 - p][:, None, list(TORSO_JOINTS), :], axis=-1)
-        out |= (d < near).any(axis=(1, 2))
-    return out
 
 
 def physics_stats(joints, fps: float = FPS, floor: float = 0.0) -> dict:

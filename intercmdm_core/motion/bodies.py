@@ -41,6 +41,17 @@ TORSO_JOINTS = (0, 3, 6, 9, 12)      # pelvis, spine1, spine2, spine3, neck
 TORSO_NEAR_M = 0.10                  # a joint closer than this to the other's torso joint is "inside"
 
 
+def joint_in_torso(j: np.ndarray, near: float = TORSO_NEAR_M) -> np.ndarray:
+    """Per frame, whether any joint of one person is within ``near`` (0.10 m) of a torso joint (0, 3,
+    6, 9, 12) of the other, bool ``[T]``, for joints ``[2, T, 22, 3]`` (metres). The statistic of
+    `eval physics` and the score of the sampler's start selection (`pipeline.start_score`)."""
+    out = np.zeros(j.shape[1], dtype=bool)
+    for p in (0, 1):
+        d = np.linalg.norm(j[p][:, :, None, :] - j[1 - p][:, None, list(TORSO_JOINTS), :], axis=-1)
+        out |= (d < near).any(axis=(1, 2))
+    return out
+
+
 def closest_points(p1, q1, p2, q2, eps: float = 1e-12):
     """Closest points between segments ``p1-q1`` and ``p2-q2`` (``[..., 3]`` each, broadcasting).
 

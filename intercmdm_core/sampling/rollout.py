@@ -27,6 +27,7 @@ from safetensors.torch import save as st_save
 
 from ..checkpoint import read_header
 from .sampler import Denoiser, SegmentSpec, sample_segment, uncond_text
+from .start import choose_start, selection_iterations
 from ..timeline import Segment, Timeline, caption_label
 
 STATE_VERSION = 1
@@ -136,7 +137,8 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
             state: RolloutState | None = None, observed: torch.Tensor | None = None,
             observed_person: int = 1, model_id: str = "", denoiser_factory: Callable | None = None,
             on_block: Callable | None = None, on_step: Callable | None = None,
-            should_cancel: Callable | None = None, window_hop: int = 1) -> RolloutState:
+            should_cancel: Callable | None = None, window_hop: int = 1, start_candidates: int = 1,
+            score_start: Callable | None = None, start_blocks: int = 6) -> RolloutState:
     """Run every segment of `timeline` after `state` (or from scratch) and return the new state.
 
     encode_text(caption) -> (tokens [1, L, d_text], mask [1, L]), called once per distinct caption
@@ -146,10 +148,15 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
     total) counts iterations over the whole call. window_hop: the view's bottom moves in hops of this
     many blocks (`sampler.view_bottom`; 1 = the hard crop). The state is updated segment by segment, so after a
     cancel it holds every completed segment.
+    start_candidates > 1 with score_start(latents [2, B, d_z]) -> float: a new take (no state, no
+    observed motion) draws its first block from up to that many noises and keeps the first whose first
+    `start_blocks` blocks score clean (`start.choose_start`); the variant and the scores go to
+    `state.meta["start"]`, and the progress count includes the selection's iterations.
     """
     bs = model.cfg.block_size
     d = model.cfg.latent_dim
     dev = next(model.parameters()).device
+    fresh = state is None
     if state is None:
         state = RolloutState(latents=torch.zeros(2, 0, d, device=dev), seed=int(seed), block_size=bs,
                              boundaries=[0], model_id=model_id,
@@ -166,15 +173,34 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
     resolved = [seg.resolved(mask, delta, reactor) for seg in timeline.segments]
     counts = [s.num_blocks(bs * 4) for s in resolved]
     iters = [(c - 1) * stagger + steps for c in counts]
-    total, done_before = sum(iters), 0
+    select = (fresh and obs is None and score_start is not None and start_candidates != 1
+              and len(resolved) > 0)
+    first_spec = SegmentSpec(0, counts[0], resolved[0].mask, resolved[0].delta, resolved[0].reactor,
+                             resolved[0].one_way) if select else None
+    pre = selection_iterations(start_candidates, first_spec, start_blocks, steps, stagger) if select else 0
+    total, done_before = sum(iters) + pre, pre
     make = denoiser_factory or (lambda cond, unc, w: Denoiser(model, cond, unc, w))
     memo: dict = {}
     for seg in resolved:                   # refuse a caption-less segment before generating anything
         _check_captions(seg)
-    for seg, count, it in zip(resolved, counts, iters):
+
+    def condition(seg):
         cond = text_condition(encode_text, seg, memo)
         cond = (cond[0].to(dev), cond[1].to(dev))
-        unc = uncond_text(*cond) if cfg_scale != 1.0 else None
+        return cond, (uncond_text(*cond) if cfg_scale != 1.0 else None)
+
+    if select:
+        cond, unc = condition(resolved[0])
+        variant, scores = choose_start(
+            lambda: make(cond, unc, cfg_scale), first_spec, score_start, start_candidates, blocks=start_blocks,
+            block_size=bs, latent_dim=d, steps=steps, stagger=stagger,
+            window_blocks=window_blocks, seed=state.seed, shift=shift, device=dev,
+            on_step=(lambda i, _n: on_step(i, total)) if on_step is not None else None,
+            should_cancel=should_cancel)
+        state.meta["start"] = {"variant": variant, "scores": scores}
+    variant = int(state.meta.get("start", {}).get("variant", 0))
+    for seg, count, it in zip(resolved, counts, iters):
+        cond, unc = condition(seg)
         denoiser = make(cond, unc, cfg_scale)
         spec = SegmentSpec(state.next_block, count, seg.mask, seg.delta, seg.reactor, seg.one_way)
 
@@ -186,7 +212,7 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
                              stagger=stagger, window_blocks=window_blocks, seed=state.seed, shift=shift,
                              observed=obs, observed_person=state.observed_person or 1,
                              on_block=on_block, on_step=step_cb, should_cancel=should_cancel,
-                             window_hop=window_hop)
+                             window_hop=window_hop, start_variant=variant)
         state.latents = torch.cat([state.latents, new], dim=1)
         state.segments.append(_segment_dict(seg))
         state.boundaries.append(state.next_block)

@@ -64,9 +64,14 @@ def flow_schedule(steps: int, shift: float = 1.0) -> torch.Tensor:
     return shift * u / (1.0 + (shift - 1.0) * u)
 
 
-def block_noise(seed: int, block: int, shape, device=None) -> torch.Tensor:
-    """The initial noise of absolute block `block`: [2, B, d_z], independent of the run's split."""
-    gen = torch.Generator().manual_seed((int(seed) * 1_000_003 + int(block) * 7_919) % (2 ** 63 - 1))
+def block_noise(seed: int, block: int, shape, device=None, variant: int = 0) -> torch.Tensor:
+    """The initial noise of absolute block `block`: [2, B, d_z], independent of the run's split.
+    variant > 0: another draw for the same block (the start candidates of `start.choose_start`);
+    variant 0 is the block's own noise."""
+    key = (int(seed) * 1_000_003 + int(block) * 7_919) % (2 ** 63 - 1)
+    if variant:
+        key = (key + int(variant) * 2_654_435_761 * 104_729) % (2 ** 63 - 1)
+    gen = torch.Generator().manual_seed(key)
     return torch.randn(shape, generator=gen).to(device)
 
 
@@ -121,7 +126,8 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
                    latent_dim: int, steps: int, stagger: int, window_blocks: int, seed: int,
                    shift: float = 1.0, observed: torch.Tensor | None = None, observed_person: int = 1,
                    on_block: Callable | None = None, on_step: Callable | None = None,
-                   should_cancel: Callable | None = None, window_hop: int = 1) -> torch.Tensor:
+                   should_cancel: Callable | None = None, window_hop: int = 1,
+                   start_variant: int = 0) -> torch.Tensor:
     """Generate `spec.num_blocks` blocks after `context`.
 
     context: clean latents [2, start_block*B, d_z] of every earlier block (only the last
@@ -129,7 +135,9 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
     whole take (reaction mode), or None. Returns the new blocks' clean latents [2, n*B, d_z].
     on_block(abs_block, latents [2, B, d_z]) fires as each block becomes clean; on_step(done, total)
     after every iteration. window_hop: the view's bottom moves in hops of this many blocks
-    (1 <= window_hop <= window_blocks; 1 = the hard crop; see `view_bottom`).
+    (1 <= window_hop <= window_blocks; 1 = the hard crop; see `view_bottom`). start_variant: the
+    noise variant of the take's first block (absolute block 0; `block_noise`), the one the start
+    selection chose (`start.choose_start`); every other block keeps its own noise.
     """
     if stagger < 1:
         raise ValueError(f"stagger: must be >= 1, got {stagger}")
@@ -155,7 +163,8 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
     prepare = getattr(denoiser, "prepare_levels", None)      # the engine's per-level tables, at once
     if prepare is not None:
         prepare(ts.float())
-    x = [block_noise(seed, s0 + j, (2, bs, latent_dim), dev) for j in range(n)]
+    x = [block_noise(seed, s0 + j, (2, bs, latent_dim), dev, variant=start_variant if s0 + j == 0 else 0)
+         for j in range(n)]
     if reaction:
         for j in range(n):
             x[j][obs_p] = observed[(s0 + j) * bs:(s0 + j + 1) * bs]

@@ -1,0 +1,175 @@
+"""Start selection (sampling/start.py): a new take's first block drawn from a few noises, the first
+clean one kept; exact against the sampler, wired through the pipeline, the CLI and the worker."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from intercmdm_core.cli.main import main
+from intercmdm_core.config import InterCMDMConfig, SamplerConfig
+from intercmdm_core.motion.bodies import joint_in_torso
+from intercmdm_core.pipeline import InterCMDMPipeline
+from intercmdm_core.sampling.rollout import RolloutState, text_condition
+from intercmdm_core.sampling.sampler import Denoiser, SegmentSpec, block_noise, sample_segment, uncond_text
+from intercmdm_core.sampling.start import choose_start
+from intercmdm_core.timeline import parse_timeline
+
+SEGS = [{"text": "walk, shake hands", "seconds": 0.8}, {"text": "wave", "seconds": 0.4}]
+
+
+@pytest.fixture(scope="module")
+def pipe():
+    p = InterCMDMPipeline.from_config(InterCMDMConfig.preset("tiny"), seed=0)
+    with torch.no_grad():
+        for w in p.dit.parameters():
+            w.normal_(0, 0.1)
+    return p
+
+
+class Scores:
+    """A score function that answers from a list, one value per call, and counts the calls."""
+
+    def __init__(self, values):
+        self.values, self.calls = list(values), 0
+
+    def __call__(self, latents):
+        assert latents.shape[0] == 2 and latents.shape[1] % 3 == 0    # whole blocks of both people
+        self.calls += 1
+        return self.values[self.calls - 1]
+
+
+def gen(pipe, segs=SEGS, **kw):
+    return pipe.generate(parse_timeline({"segments": segs}), seed=3, steps=3, cleanup=False, **kw)
+
+
+def test_block_noise_variants():
+    a = block_noise(5, 0, (2, 3, 4))
+    assert torch.equal(block_noise(5, 0, (2, 3, 4), variant=0), a)       # variant 0: the block's own
+    others = [block_noise(5, 0, (2, 3, 4), variant=v) for v in (1, 2, 3)]
+    assert all((o - a).abs().max() > 0.1 for o in others)
+    assert (others[0] - others[1]).abs().max() > 0.1
+    assert torch.equal(block_noise(5, 0, (2, 3, 4), variant=2), others[1])   # deterministic
+
+
+def test_choose_start_keeps_the_first_clean_variant(pipe):
+    tl = parse_timeline({"segments": SEGS[:1]})
+    cond = text_condition(pipe.encode_text, tl.segments[0])
+    make = lambda: Denoiser(pipe.dit, cond, uncond_text(*cond), 2.0)     # noqa: E731
+    spec = SegmentSpec(0, 2)
+    kw = dict(blocks=3, block_size=3, latent_dim=pipe.dit.cfg.latent_dim, steps=3, stagger=1, window_blocks=6,
+              seed=3)
+    for values, best, tried in (([0.0], 0, 1), ([2.0, 0.0], 1, 2), ([3.0, 1.0, 0.0, 0.0], 2, 3),
+                                ([3.0, 1.0, 1.0, 2.0], 1, 4), ([1.0, 1.0, 1.0, 1.0], 0, 4)):
+        s = Scores(values)
+        variant, scores = choose_start(make, spec, s, 4, **kw)
+        assert (variant, s.calls, scores) == (best, tried, values[:tried])
+    with pytest.raises(ValueError, match="start_candidates"):
+        choose_start(make, spec, Scores([0.0]), 0, **kw)
+    with pytest.raises(ValueError, match="first block"):
+        choose_start(make, SegmentSpec(2, 1), Scores([0.0]), 2, **kw)
+    with pytest.raises(ValueError, match="start_blocks"):
+        choose_start(make, spec, Scores([0.0]), 2, **{**kw, "blocks": 0})
+
+
+@pytest.mark.parametrize("cached", [False, True], ids=["uncached", "engine"])
+def test_the_chosen_first_block_is_the_takes_own(pipe, monkeypatch, cached):
+    """A start that scores clean keeps the take bit for bit; a rejected one is replaced by the variant
+    whose first blocks, drawn alone, are exactly the take's first blocks (under the simultaneous mask a
+    block sees nothing after it), and the rest of the take follows from them."""
+    plain = gen(pipe, start_candidates=1, cached=cached)
+    assert "start" not in plain.state.meta
+    monkeypatch.setattr(pipe, "start_score", Scores([0.0]))
+    kept = gen(pipe, start_candidates=4, cached=cached)
+    assert np.array_equal(kept.joints, plain.joints)
+    assert kept.state.meta["start"] == {"variant": 0, "scores": [0.0]}
+    monkeypatch.setattr(pipe, "start_score", Scores([5.0, 0.0]))
+    moved = gen(pipe, start_candidates=4, cached=cached)
+    assert moved.state.meta["start"] == {"variant": 1, "scores": [5.0, 0.0]}
+    assert np.abs(moved.joints - plain.joints).max() > 1e-3
+    cond = text_condition(pipe.encode_text, parse_timeline({"segments": SEGS[:1]}).segments[0])
+    alone = sample_segment(Denoiser(pipe.dit, cond, uncond_text(*cond), pipe.config.sampler.cfg_scale),
+                           torch.zeros(2, 0, pipe.dit.cfg.latent_dim), SegmentSpec(0, 2), block_size=3,
+                           latent_dim=pipe.dit.cfg.latent_dim, steps=3, stagger=pipe.config.sampler.stagger,
+                           window_blocks=6, seed=3, start_variant=1)
+    # the 0.8 s segment has 2 blocks (fewer than start_blocks, 3): the whole segment was scored
+    assert torch.allclose(moved.state.latents[:, :6], alone, atol=1e-5)
+    # Extend never selects (the first block is made) and continues the chosen take exactly
+    monkeypatch.setattr(pipe, "start_score", Scores([5.0, 0.0]))
+    first = gen(pipe, SEGS[:1], start_candidates=4, cached=cached)
+    monkeypatch.setattr(pipe, "start_score", Scores([]))              # called on Extend: an IndexError
+    rest = pipe.generate(parse_timeline({"segments": SEGS[1:]}), steps=3, cleanup=False, cached=cached,
+                         state=RolloutState.from_bytes(first.state.to_bytes()))
+    assert np.allclose(np.concatenate([first.joints, rest.joints], 1), moved.joints, atol=1e-5)
+
+
+def test_progress_counts_the_selection(pipe, monkeypatch):
+    seen = []
+    monkeypatch.setattr(pipe, "start_score", Scores([1.0, 0.0]))
+    gen(pipe, start_candidates=3, on_progress=lambda d, t: seen.append((d, t)))
+    totals = {t for _, t in seen}
+    assert len(totals) == 1
+    total = totals.pop()
+    done = [d for d, _ in seen]
+    assert done == sorted(done) and done[-1] == total
+    plain = []
+    gen(pipe, start_candidates=1, on_progress=lambda d, t: plain.append(t))
+    # 3 candidates x the pyramid of the segment's 2 blocks: (2 - 1) x stagger 1 + 3 steps
+    assert total == plain[0] + 3 * (1 + 3)
+
+
+def test_no_selection_in_reaction_mode_and_bad_values(pipe, monkeypatch):
+    s = Scores([])
+    monkeypatch.setattr(pipe, "start_score", s)
+    obs = np.zeros((40, 22, 3))
+    obs[:, :, 1] = np.linspace(0, 1.6, 22)
+    m = pipe.generate(parse_timeline({"segments": SEGS[:1]}), seed=0, steps=2, observed=obs, cleanup=False,
+                      start_candidates=4)
+    assert s.calls == 0 and "start" not in m.state.meta
+    for bad in (0, 65, 2.0, True):
+        with pytest.raises(ValueError, match="start_candidates"):
+            gen(pipe, start_candidates=bad)
+    cfg = InterCMDMConfig.preset("tiny").to_dict()
+    del cfg["sampler"]["start_candidates"]                 # a checkpoint from before the option
+    assert InterCMDMConfig.from_dict(cfg).sampler.start_candidates == SamplerConfig().start_candidates == 8
+    cfg["sampler"]["start_candidates"] = 0
+    with pytest.raises(ValueError, match="start_candidates"):
+        InterCMDMConfig.from_dict(cfg)
+    cfg["sampler"]["start_candidates"] = 4
+    for bad in (0, 7, 1.5):                                 # the tiny window is 6 blocks
+        cfg["sampler"]["start_blocks"] = bad
+        with pytest.raises(ValueError, match="start_blocks"):
+            InterCMDMConfig.from_dict(cfg)
+
+
+def test_the_default_score_counts_frames_with_a_body_inside_the_other(pipe, monkeypatch):
+    body = np.zeros((12, 22, 3))
+    body[:, :, 1] = np.linspace(0.0, 1.7, 22)          # a column of joints
+    apart = np.stack([body, body + [1.0, 0, 0]])
+    inside = np.stack([body, body + [0.05, 0, 0]])
+    inside[1, :4] += [1.0, 0, 0]                         # the first 4 frames apart, 8 inside
+    z = torch.zeros(2, 3, pipe.dit.cfg.latent_dim)
+    for joints, want in ((apart, 0.0), (inside, 8.0)):
+        monkeypatch.setattr(pipe, "decode_latents", lambda _z, j=joints: (j, None))
+        assert pipe.start_score(z) == want == float(joint_in_torso(joints).sum())
+
+
+def test_cli_takes_the_option(pipe, tmp_path, capsys):
+    ckpt = tmp_path / "tiny"
+    pipe.save(ckpt)
+    tl = tmp_path / "t.json"
+    tl.write_text(json.dumps({"segments": SEGS[:1]}))
+    st = tmp_path / "s.bin"
+    assert main(["generate", "--timeline", str(tl), "--out", str(tmp_path / "a.npz"), "--checkpoint", str(ckpt),
+                 "--steps", "2", "--start-candidates", "1", "--state-out", str(st)]) == 0
+    assert "start" not in RolloutState.load(st).meta
+    assert main(["generate", "--timeline", str(tl), "--out", str(tmp_path / "a.npz"), "--checkpoint", str(ckpt),
+                 "--steps", "2", "--start-candidates", "3", "--state-out", str(st)]) == 0
+    start = RolloutState.load(st).meta["start"]
+    assert 0 <= start["variant"] < 3 and 1 <= len(start["scores"]) <= 3
+    with pytest.raises(SystemExit) as exc:
+        main(["generate", "--timeline", str(tl), "--out", str(tmp_path / "a.npz"), "--checkpoint", str(ckpt),
+              "--start-candidates", "0"])
+    assert exc.value.code == 2
+    assert "--start-candidates" in capsys.readouterr().err
+
