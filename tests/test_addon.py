@@ -369,6 +369,12 @@ def test_generate_and_extend_with_a_caption_per_person(scene, ext, tmp_path):
     plan = ops_mod(ext).plan_job(bpy.context, "generate")
     assert plan.request["timeline"]["segments"] == [{"seconds": 0.4, "mask": "independent",
                                                      "text1": "one squats", "text2": "one walks"}]
+    assert plan.request["start_candidates"] == p.start_candidates == 8          # the panel's Start draws
+    p.start_candidates = 1
+    assert ops_mod(ext).plan_job(bpy.context, "generate").request["start_candidates"] == 1
+    log = []
+    ext.addon.INTERCMDM_PT_settings.draw(type("P", (), {"layout": _Layout(log)})(), bpy.context)
+    assert ("prop", "start_candidates") in log
     assert bpy.ops.intercmdm.generate() == {"FINISHED"}
     assert ("one squats | one walks", 1) in [(m.name, m.frame) for m in scene.timeline_markers]
     path = tmp_path / "own.blend"
