@@ -242,7 +242,12 @@ class InterCMDMPipeline:
         decoder = self.vae.streaming_decoder(batch=2, device=self.device)
         if state is not None and state.decoder_state:
             decoder.load_state_dict({k: v.to(self.device) for k, v in state.decoder_state.items()})
-        chunks_j, chunks_r = [], []
+        # the call's frames are known in advance: the joints and rotations go straight into their
+        # final arrays (no list of blocks concatenated at the end, which held both at once)
+        n_frames = sum(timeline.block_counts(self.block_frames)) * self.block_frames
+        out_j = np.empty((2, n_frames, 22, 3), np.float32)
+        out_r = np.empty((2, n_frames, 22, 3, 3), np.float32)
+        filled = {"j": 0, "r": 0}
         cleaner = self._cleanup_pass(cleanup, state, observed_person if obs_latents is not None else None,
                                      transform)
 
@@ -255,7 +260,9 @@ class InterCMDMPipeline:
                 joints = np.stack([transform.invert(joints[p], 0) for p in range(2)])
                 rots = rots.copy()
                 rots[:, :, 0] = transform.rotation.T @ rots[:, :, 0]
-            chunks_r.append(rots.astype(np.float32))
+            r0 = filled["r"]
+            out_r[:, r0:r0 + rots.shape[1]] = rots
+            filled["r"] = r0 + rots.shape[1]
             if cleaner is not None:
                 # the pass holds back the last lookahead_frames of each block until the next block
                 # (or the flush below) is known: it streams what it has cleaned, in order
@@ -265,10 +272,12 @@ class InterCMDMPipeline:
         def emit(joints):
             if joints.shape[1] == 0:
                 return
-            start = start_block * self.block_frames + sum(c.shape[1] for c in chunks_j)
-            chunks_j.append(joints.astype(np.float32))
+            j0 = filled["j"]
+            view = out_j[:, j0:j0 + joints.shape[1]]
+            view[...] = joints
+            filled["j"] = j0 + joints.shape[1]
             if on_block is not None:
-                on_block(start, chunks_j[-1])
+                on_block(start_block * self.block_frames + j0, view)
 
         def flush():
             # the end of the call (or a cancel): the frames held back are cleaned without look-ahead
@@ -302,10 +311,8 @@ class InterCMDMPipeline:
                     st.meta["cleanup"] = cleaner.state_dict()
         if transform is not None and state is None:
             st.meta["transform"] = _transform_to_meta(transform)
-        n_new = len(chunks_r)                     # decoded blocks (joints come in shifted chunks)
-        joints = np.concatenate(chunks_j, axis=1) if chunks_j else np.zeros((2, 0, 22, 3), np.float32)
-        rots = np.concatenate(chunks_r, axis=1) if chunks_r else np.zeros((2, 0, 22, 3, 3), np.float32)
-        assert n_new == st.next_block - start_block and joints.shape[1] == rots.shape[1]
+        joints, rots = out_j[:, :filled["j"]], out_r[:, :filled["r"]]
+        assert filled["r"] == (st.next_block - start_block) * self.block_frames == joints.shape[1]
         caps = [segment_captions(s) for s in st.segments]
         return Motion(joints=joints, rotations=rots, start_frame=start_block * self.block_frames,
                       boundaries=[b * self.block_frames for b in st.boundaries],

@@ -444,6 +444,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default=os.environ.get("INTERCMDM_DEVICE", "cpu"))
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     args = ap.parse_args(argv)
+    from .runtime import single_malloc_arena
+    single_malloc_arena()                 # the worker's own process: one malloc arena (runtime.py)
     if args.threads > 0:
         os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
         try:

@@ -470,3 +470,20 @@ def test_fp32_engine_shares_layer_by_layer(monkeypatch):
     monkeypatch.setattr(E, "_stack_layer", spy)
     StreamEngine(m, threads=1)
     assert shared_when_stacked == [[i < n for i in range(3)] for n in range(3)]
+
+
+def test_process_memory_settings():
+    """The core's own processes (CLI, worker) use one malloc arena; both helpers are no-ops without glibc."""
+    import ctypes
+    import platform
+
+    from intercmdm_core import runtime
+    glibc = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
+    assert runtime.single_malloc_arena() is glibc
+    runtime.return_freed_memory()
+    if glibc:
+        assert runtime._libc() is not None and isinstance(runtime._libc(), ctypes.CDLL)
+    import unittest.mock as mock
+    with mock.patch.object(runtime, "_libc", lambda: None):
+        assert runtime.single_malloc_arena() is False
+        runtime.return_freed_memory()

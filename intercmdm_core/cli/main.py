@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from ..model.masks import MASK_KINDS
+from ..runtime import single_malloc_arena
 
 _COMMANDS = {}
 
@@ -134,6 +135,7 @@ def _register_optional():
 
 
 def main(argv=None) -> int:
+    single_malloc_arena()                 # our own process: one malloc arena (runtime.py)
     argv = list(sys.argv[1:] if argv is None else argv)
     _register_optional()
     if not argv or argv[0] in ("-h", "--help"):

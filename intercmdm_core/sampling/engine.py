@@ -63,6 +63,7 @@ import os
 import torch
 import torch.nn.functional as F
 
+from ..runtime import return_freed_memory
 from ..model.dit import apply_rope, person_text_bias
 from ..model.masks import build_mask
 
@@ -160,7 +161,7 @@ class StreamEngine:
                     W = _quantize(W)
                 if share:
                     _share(layer, W)
-                    _return_freed_memory()
+                    return_freed_memory()
                 stacks.append(W)
             self.stack = [_views(W) for W in stacks]
         self.shares_weights = share
@@ -481,16 +482,6 @@ def _share(layer, W: dict) -> None:
                 o += dout
 
 
-def _return_freed_memory() -> None:
-    """Hand the model's freed weight buffers back to the OS (glibc keeps freed heap memory otherwise:
-    measured on Base, +32 MB RSS without this, +2 MB with it). A no-op where glibc is absent."""
-    try:
-        import ctypes
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-
-
 def _get(module, dotted: str):
     for part in dotted.split("."):
         module = module[int(part)] if part.isdigit() else getattr(module, part)
@@ -536,6 +527,7 @@ class CachedDenoiser:
     def begin_segment(self, spec) -> None:
         self.spec = spec
         self._clear()
+        return_freed_memory()           # the last segment's cache and temporaries
 
     def prepare_levels(self, levels: torch.Tensor) -> None:
         """The sampler's noise levels of this segment (float32, as its k): their modulation and time
