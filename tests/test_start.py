@@ -31,11 +31,12 @@ class Scores:
     """A score function that answers from a list, one value per call, and counts the calls."""
 
     def __init__(self, values):
-        self.values, self.calls = list(values), 0
+        self.values, self.calls, self.seen = list(values), 0, []
 
     def __call__(self, latents):
         assert latents.shape[0] == 2 and latents.shape[1] % 3 == 0    # whole blocks of both people
         self.calls += 1
+        self.seen.append(latents.clone())
         return self.values[self.calls - 1]
 
 
@@ -53,23 +54,47 @@ def test_block_noise_variants():
 
 
 def test_choose_start_keeps_the_first_clean_variant(pipe):
+    """Each candidate is the segment's own run, probed once its first blocks are clean: a clean one runs
+    on and is returned (drawn once), a dirty one is abandoned there without delivering a block; the last
+    candidate runs on when it is the best so far, otherwise the best is run again."""
     tl = parse_timeline({"segments": SEGS[:1]})
     cond = text_condition(pipe.encode_text, tl.segments[0])
-    make = lambda: Denoiser(pipe.dit, cond, uncond_text(*cond), 2.0)     # noqa: E731
-    spec = SegmentSpec(0, 2)
-    kw = dict(blocks=3, block_size=3, latent_dim=pipe.dit.cfg.latent_dim, steps=3, stagger=1, window_blocks=6,
-              seed=3)
-    for values, best, tried in (([0.0], 0, 1), ([2.0, 0.0], 1, 2), ([3.0, 1.0, 0.0, 0.0], 2, 3),
-                                ([3.0, 1.0, 1.0, 2.0], 1, 4), ([1.0, 1.0, 1.0, 1.0], 0, 4)):
-        s = Scores(values)
-        variant, scores = choose_start(make, spec, s, 4, **kw)
+    spec = SegmentSpec(0, 4)
+    kw = dict(block_size=3, latent_dim=pipe.dit.cfg.latent_dim, steps=3, stagger=1, window_blocks=6, seed=3)
+
+    def full(v):
+        return sample_segment(Denoiser(pipe.dit, cond, uncond_text(*cond), 2.0), torch.zeros(2, 0, kw["latent_dim"]),
+                              spec, start_variant=v, **kw)
+
+    want = {v: full(v) for v in range(4)}
+    for values, best, tried, runs in (([0.0], 0, 1, 1), ([2.0, 0.0], 1, 2, 2), ([3.0, 1.0, 0.0, 0.0], 2, 3, 3),
+                                      ([3.0, 1.0, 1.0, 2.0], 1, 4, 5), ([1.0, 1.0, 1.0, 1.0], 0, 4, 5),
+                                      ([3.0, 2.0, 2.5, 0.5], 3, 4, 4)):
+        s, calls, delivered, counts = Scores(values), [], [], []
+
+        def run(v, probe, step):
+            calls.append(v)
+            got = []
+            delivered.append(got)
+            return sample_segment(Denoiser(pipe.dit, cond, uncond_text(*cond), 2.0),
+                                 torch.zeros(2, 0, kw["latent_dim"]), spec, start_variant=v, probe=probe,
+                                 on_block=lambda b, z: got.append(b), on_step=lambda i, _n: step(i), **kw)
+
+        variant, scores, z = choose_start(run, spec, s, 4, blocks=2, steps=3, stagger=1, on_step=counts.append)
         assert (variant, s.calls, scores) == (best, tried, values[:tried])
+        assert len(calls) == runs and calls[-1] == best
+        assert torch.equal(z, want[best])                       # the kept run is the plain run of its variant
+        assert delivered == [[]] * (runs - 1) + [[0, 1, 2, 3]]  # abandoned runs delivered nothing
+        for v, got in enumerate(s.seen):                        # each scored its own first 2 blocks
+            assert torch.equal(got, want[v][:, :6])
+        per = (2 - 1) * 1 + 3                                   # iterations until 2 blocks are clean
+        assert counts == sorted(counts) and counts[-1] == 4 * per + (4 - 1) * 1 + 3
     with pytest.raises(ValueError, match="start_candidates"):
-        choose_start(make, spec, Scores([0.0]), 0, **kw)
+        choose_start(run, spec, Scores([0.0]), 0, blocks=2, steps=3, stagger=1)
     with pytest.raises(ValueError, match="first block"):
-        choose_start(make, SegmentSpec(2, 1), Scores([0.0]), 2, **kw)
+        choose_start(run, SegmentSpec(2, 1), Scores([0.0]), 2, blocks=2, steps=3, stagger=1)
     with pytest.raises(ValueError, match="start_blocks"):
-        choose_start(make, spec, Scores([0.0]), 2, **{**kw, "blocks": 0})
+        choose_start(run, spec, Scores([0.0]), 2, blocks=0, steps=3, stagger=1)
 
 
 @pytest.mark.parametrize("cached", [False, True], ids=["uncached", "engine"])
@@ -101,6 +126,22 @@ def test_the_chosen_first_block_is_the_takes_own(pipe, monkeypatch, cached):
     rest = pipe.generate(parse_timeline({"segments": SEGS[1:]}), steps=3, cleanup=False, cached=cached,
                          state=RolloutState.from_bytes(first.state.to_bytes()))
     assert np.allclose(np.concatenate([first.joints, rest.joints], 1), moved.joints, atol=1e-5)
+
+
+@pytest.mark.parametrize("mask", ["simultaneous", "leader_follower", "reactive"])
+def test_the_score_sees_the_takes_own_first_blocks(pipe, monkeypatch, mask):
+    """Under every mask (the follower and the reactor see blocks in flight beside them) the blocks scored
+    are exactly the take's first blocks: the kept candidate is the take's own run."""
+    seg = {"text": "lead and follow", "seconds": 3.0, "mask": mask}
+    if mask == "leader_follower":
+        seg["delta"] = 2
+    s = Scores([5.0, 0.0])
+    monkeypatch.setattr(pipe, "start_score", s)
+    m = gen(pipe, [seg], start_candidates=3)
+    assert m.state.meta["start"]["variant"] == 1
+    n = s.seen[1].shape[1]
+    assert n == 3 * pipe.config.sampler.start_blocks < m.state.latents.shape[1]
+    assert torch.equal(s.seen[1], m.state.latents[:, :n])
 
 
 def test_progress_counts_the_selection(pipe, monkeypatch):

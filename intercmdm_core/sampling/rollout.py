@@ -150,8 +150,10 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
     cancel it holds every completed segment.
     start_candidates > 1 with score_start(latents [2, B, d_z]) -> float: a new take (no state, no
     observed motion) draws its first block from up to that many noises and keeps the first whose first
-    `start_blocks` blocks score clean (`start.choose_start`); the variant and the scores go to
-    `state.meta["start"]`, and the progress count includes the selection's iterations.
+    `start_blocks` blocks score clean (`start.choose_start`: each candidate is the first segment, run
+    until those blocks are clean and scored there; the one kept runs on, nothing is drawn twice); the
+    variant and the scores go to `state.meta["start"]`, and the progress count includes the selection's
+    iterations.
     """
     bs = model.cfg.block_size
     d = model.cfg.latent_dim
@@ -189,30 +191,32 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
         cond = (cond[0].to(dev), cond[1].to(dev))
         return cond, (uncond_text(*cond) if cfg_scale != 1.0 else None)
 
-    if select:
-        cond, unc = condition(resolved[0])
-        variant, scores = choose_start(
-            lambda: make(cond, unc, cfg_scale), first_spec, score_start, start_candidates, blocks=start_blocks,
-            block_size=bs, latent_dim=d, steps=steps, stagger=stagger,
-            window_blocks=window_blocks, seed=state.seed, shift=shift, device=dev,
-            on_step=(lambda i, _n: on_step(i, total)) if on_step is not None else None,
-            should_cancel=should_cancel)
-        state.meta["start"] = {"variant": variant, "scores": scores}
     variant = int(state.meta.get("start", {}).get("variant", 0))
-    for seg, count, it in zip(resolved, counts, iters):
+    for n_seg, (seg, count, it) in enumerate(zip(resolved, counts, iters)):
         cond, unc = condition(seg)
-        denoiser = make(cond, unc, cfg_scale)
         spec = SegmentSpec(state.next_block, count, seg.mask, seg.delta, seg.reactor, seg.one_way)
 
-        def step_cb(i, _n, base=done_before):
-            if on_step is not None:
-                on_step(base + i, total)
+        def run(v, probe=None, step=None, cond=cond, unc=unc, spec=spec, base=done_before):
+            def step_cb(i, _n):
+                if step is not None:                       # the selection counts its candidates
+                    step(i)
+                elif on_step is not None:
+                    on_step(base + i, total)
+            return sample_segment(make(cond, unc, cfg_scale), state.latents, spec, block_size=bs, latent_dim=d,
+                                  steps=steps, stagger=stagger, window_blocks=window_blocks, seed=state.seed,
+                                  shift=shift, observed=obs, observed_person=state.observed_person or 1,
+                                  on_block=on_block, on_step=step_cb, should_cancel=should_cancel,
+                                  window_hop=window_hop, start_variant=v, probe=probe)
 
-        new = sample_segment(denoiser, state.latents, spec, block_size=bs, latent_dim=d, steps=steps,
-                             stagger=stagger, window_blocks=window_blocks, seed=state.seed, shift=shift,
-                             observed=obs, observed_person=state.observed_person or 1,
-                             on_block=on_block, on_step=step_cb, should_cancel=should_cancel,
-                             window_hop=window_hop, start_variant=variant)
+        if select and n_seg == 0:
+            # the first segment, run per candidate until its first blocks are scored (start.py)
+            variant, scores, new = choose_start(
+                run, spec, score_start,
+                start_candidates, blocks=start_blocks, steps=steps, stagger=stagger,
+                on_step=(lambda i: on_step(i, total)) if on_step is not None else None)
+            state.meta["start"] = {"variant": variant, "scores": scores}
+        else:
+            new = run(variant)
         state.latents = torch.cat([state.latents, new], dim=1)
         state.segments.append(_segment_dict(seg))
         state.boundaries.append(state.next_block)

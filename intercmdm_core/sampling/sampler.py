@@ -45,6 +45,10 @@ class GenerationCancelled(RuntimeError):
     """Raised when `should_cancel()` returned True; blocks finished before that were delivered."""
 
 
+class StartRejected(Exception):
+    """Raised by a `sample_segment` probe to abandon the run (the start selection, `start.py`)."""
+
+
 @dataclass
 class SegmentSpec:
     """What one segment asks of the sampler."""
@@ -127,7 +131,7 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
                    shift: float = 1.0, observed: torch.Tensor | None = None, observed_person: int = 1,
                    on_block: Callable | None = None, on_step: Callable | None = None,
                    should_cancel: Callable | None = None, window_hop: int = 1,
-                   start_variant: int = 0) -> torch.Tensor:
+                   start_variant: int = 0, probe: tuple[int, Callable] | None = None) -> torch.Tensor:
     """Generate `spec.num_blocks` blocks after `context`.
 
     context: clean latents [2, start_block*B, d_z] of every earlier block (only the last
@@ -138,6 +142,10 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
     (1 <= window_hop <= window_blocks; 1 = the hard crop; see `view_bottom`). start_variant: the
     noise variant of the take's first block (absolute block 0; `block_noise`), the one the start
     selection chose (`start.choose_start`); every other block keeps its own noise.
+    probe = (m, check): once the segment's first m blocks are clean (min(m, n)), check(their latents
+    [2, m*B, d_z]) runs before anything else; it raises `StartRejected` (or anything else) to abandon the
+    run. Until it has passed, on_block is held back, then fired for those blocks in order, so a run that
+    is abandoned delivers nothing.
     """
     if stagger < 1:
         raise ValueError(f"stagger: must be >= 1, got {stagger}")
@@ -170,6 +178,12 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
             x[j][obs_p] = observed[(s0 + j) * bs:(s0 + j + 1) * bs]
     done = [0] * n
     total = pyramid_iterations(n, steps, stagger)
+    held = None                        # blocks finished before the probe has passed
+    if probe is not None:
+        probe_m, check = min(int(probe[0]), n), probe[1]
+        if probe_m < 1:
+            raise ValueError(f"probe: needs at least one block, got {probe[0]!r}")
+        held = []
     for g in range(total):
         if should_cancel is not None and should_cancel():
             raise GenerationCancelled("generation cancelled")
@@ -223,7 +237,15 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
                 x[j] = x[j] + dt * vb
             done[j] += 1
             if done[j] == steps and on_block is not None:
-                on_block(b, x[j])
+                if held is None:
+                    on_block(b, x[j])
+                else:
+                    held.append(b)
+        if held is not None and done[probe_m - 1] == steps:
+            check(torch.cat(x[:probe_m], dim=1))
+            for b in held:
+                on_block(b, x[b - s0])
+            held = None
         if on_step is not None:
             on_step(g + 1, total)
     return torch.cat(x, dim=1)
