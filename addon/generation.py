@@ -538,6 +538,8 @@ class GenerationJob:
             take.observed_frames = len(plan.observed_joints) if plan.observed_joints is not None else 0
         take.checkpoint = plan.checkpoint or ""
         take.seed = plan.seed
+        if plan.kind == "generate":
+            take.start_variant = int(ev.get("start_variant", -1))
         take.fps = plan.fps
         take.warnings = "\n".join(self.warnings())
         take.anchor = plan.anchor

@@ -111,6 +111,10 @@ class INTERCMDM_PG_take(PropertyGroup):
                                  "motion the take holds (how far Extend can go)")
     checkpoint: StringProperty(name="Checkpoint")
     seed: IntProperty(name="Seed")
+    start_variant: IntProperty(name="Start draw", default=-1, min=-1,
+                               description="The start selection's choice for this take: 0 = the seed's own "
+                               "first block, k = its k-th other draw (the seed's own put a body inside the "
+                               "other); -1: not selected (Start draws 1). Extend keeps it")
     joints: PointerProperty(name="Joints", type=bpy.types.Text,
                             description="Text datablock holding the take's joints (zlib + base64 float32 "
                             "[2, T, 22, 3])")

@@ -22,6 +22,20 @@ def _set_threads():
 _set_threads()
 
 
+@pytest.fixture(scope="module")
+def open_pipe():
+    """The tiny config with random weights everywhere (the default init closes every gate)."""
+    import torch
+
+    from intercmdm_core.config import InterCMDMConfig
+    from intercmdm_core.pipeline import InterCMDMPipeline
+    pipe = InterCMDMPipeline.from_config(InterCMDMConfig.preset("tiny"), seed=0)
+    with torch.no_grad():
+        for p in pipe.dit.parameters():
+            p.normal_(0, 0.1)
+    return pipe
+
+
 @pytest.fixture
 def shared_data():
     """Path to ../shared/data; tests that need it are skipped on a user's clone without it."""

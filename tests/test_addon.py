@@ -275,6 +275,13 @@ def test_panels_draw_with_and_without_python(scene, ext, tmp_path):
         ui.INTERCMDM_UL_segments.draw_item(None, ctx, _Layout(log), props, item, 0, props, "segment_index", i)
     ui.INTERCMDM_MT_timeline_presets.draw(type("M", (), {"layout": _Layout(log)})(), ctx)
     assert ("operator", "intercmdm.timeline_load") in log
+    take = props.take                               # a take whose start the selection replaced says so
+    take.name, take.valid, take.frames = "Take", True, 24
+    for variant, shown in ((0, False), (2, True)):
+        take.start_variant = variant
+        labels = " ".join(t[1] for t in draw_all() if t[0] == "label")
+        assert ("Start: draw 3 of its first block" in labels) == shown, labels
+    take.valid = False
     prefs = ext.addon.deps.preferences()
     prefs.interpreter, prefs.python_path = "CUSTOM", str(tmp_path / "no_such_python")
     log = draw_all()
@@ -376,6 +383,7 @@ def test_generate_and_extend_with_a_caption_per_person(scene, ext, tmp_path):
     ext.addon.INTERCMDM_PT_settings.draw(type("P", (), {"layout": _Layout(log)})(), bpy.context)
     assert ("prop", "start_candidates") in log
     assert bpy.ops.intercmdm.generate() == {"FINISHED"}
+    assert p.take.start_variant == -1                     # Start draws 1: no selection
     assert ("one squats | one walks", 1) in [(m.name, m.frame) for m in scene.timeline_markers]
     path = tmp_path / "own.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
@@ -697,6 +705,8 @@ def test_generate_and_extend_on_mannequins(scene, ext, tmp_path):
     assert bpy.ops.intercmdm.generate() == {"FINISHED"}
     take = scene.intercmdm.take
     assert take.valid and take.name == "Take" and take.frames == 36 and take.segments_done == 2
+    assert 0 <= take.start_variant < 8                    # the worker's done.start_variant (Start draws 8)
+    chosen = take.start_variant
     assert [p1.animation_data.action.name, p2.animation_data.action.name] == ["Take_P1", "Take_P2"]
     for obj in (p1, p2):
         a = obj.animation_data.action
@@ -724,6 +734,7 @@ def test_generate_and_extend_on_mannequins(scene, ext, tmp_path):
     assert ops_mod(ext).warm_worker_pid() == warm        # the same worker, model already loaded
     take = scene.intercmdm.take
     assert take.frames == 48 and take.segments_done == 3
+    assert take.start_variant == chosen                   # saved in the .blend, kept by Extend
     assert [p1.animation_data.action.name, p2.animation_data.action.name] == ["Take_P1", "Take_P2"]
     assert not [a for a in bpy.data.actions if a.name.startswith("Take_P1.")]
     assert tuple(int(f) for f in p1.animation_data.action.frame_range) == (10, 57)

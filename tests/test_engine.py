@@ -315,6 +315,33 @@ def test_bench_cli_smoke(capsys, tmp_path):
     dens = run["caption_density"]["runs"]
     assert [v["captions"] for v in dens.values()] == [1, 2, 5]
     assert [v["segments"] for v in dens.values()] == [1, 2, 5]       # one fresh cache per caption
+    sel = run["start_selection"]                        # a new take's start selection, forced scores
+    assert sel["blocks_scored"] == 6 and sel["frames"] == run["runs"]["cached_fp32_48"]["frames"]
+    assert all(sel[f"rejected_{n}"]["total_s"] > 0 for n in (0, 1, 3))
+    assert "per_rejected_draw_s" in sel
+
+
+def test_start_selection_cost_forces_the_draws(monkeypatch):
+    """The bench's start-selection runs reject exactly the draws they say (every forced score is used,
+    the last one clean), and leave the pipeline's own score in place afterwards."""
+    from intercmdm_core.cli import bench
+    from intercmdm_core.pipeline import InterCMDMPipeline
+    pipe = InterCMDMPipeline.from_config(InterCMDMConfig.preset("tiny"), seed=0)
+    made = []
+
+    class Recording(bench._ForcedScores):
+        def __init__(self, values):
+            super().__init__(values)
+            made.append(self)
+
+    monkeypatch.setattr(bench, "_ForcedScores", Recording)
+    eng = StreamEngine(pipe.dit)
+    plain = bench.timed_generate(pipe, bench._timeline(48, None), steps=2, engine=eng)
+    out = bench.start_selection_cost(pipe, bench._timeline(48, None), steps=2, engine=eng, plain=plain,
+                                     rejected=(0, 2))
+    assert set(out) >= {"rejected_0", "rejected_2", "per_rejected_draw_s", "plain_total_s"}
+    assert [m.values for m in made] == [[], []]         # 1 and 3 draws scored: every value used
+    assert "start_score" not in vars(pipe)              # the method is the pipeline's own again
 
 
 # ------------------------------------------------------------------ a caption per person

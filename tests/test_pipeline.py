@@ -229,15 +229,6 @@ def raw_generate(pipe, timeline, **kw):
 RAW_OUTPUT: dict = {"cleanup": False}   # options of `generate` that give its raw output
 
 
-@pytest.fixture(scope="module")
-def open_pipe():
-    """The tiny config with random weights everywhere (the default init closes every gate)."""
-    pipe = InterCMDMPipeline.from_config(InterCMDMConfig.preset("tiny"), seed=0)
-    with torch.no_grad():
-        for p in pipe.dit.parameters():
-            p.normal_(0, 0.1)
-    return pipe
-
 
 @pytest.mark.parametrize("cached", [False, True], ids=["uncached", "engine"])
 def test_own_caption_only_under_the_independent_mask(open_pipe, cached):

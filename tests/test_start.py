@@ -9,7 +9,6 @@ import torch
 from intercmdm_core.cli.main import main
 from intercmdm_core.config import InterCMDMConfig, SamplerConfig
 from intercmdm_core.motion.bodies import joint_in_torso
-from intercmdm_core.pipeline import InterCMDMPipeline
 from intercmdm_core.sampling.rollout import RolloutState, text_condition
 from intercmdm_core.sampling.sampler import Denoiser, SegmentSpec, block_noise, sample_segment, uncond_text
 from intercmdm_core.sampling.start import choose_start
@@ -19,12 +18,8 @@ SEGS = [{"text": "walk, shake hands", "seconds": 0.8}, {"text": "wave", "seconds
 
 
 @pytest.fixture(scope="module")
-def pipe():
-    p = InterCMDMPipeline.from_config(InterCMDMConfig.preset("tiny"), seed=0)
-    with torch.no_grad():
-        for w in p.dit.parameters():
-            w.normal_(0, 0.1)
-    return p
+def pipe(open_pipe):          # conftest: the tiny config, random weights everywhere
+    return open_pipe
 
 
 class Scores:

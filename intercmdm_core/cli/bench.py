@@ -236,7 +236,7 @@ def _captions(quick: bool, seg_frames: int):
             + [f"caption number {i}: they keep moving together" for i in range(n)])
 
 
-def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1):
+def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1, start_candidates=1):
     """Best-of-`repeat` run: dict with first-block latency, total, CPU time, steady FPS, peak RSS, and
     (for the engine) its FLOP count at the first block and in all, forwards, slides, segments."""
     import torch
@@ -260,10 +260,10 @@ def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1):
             torch.cuda.reset_peak_memory_stats()
         c0 = time.process_time()
         t0[0] = time.perf_counter()
-        # the engine alone: the start selection (sampling/start.py) adds up to start_candidates draws of
-        # the first blocks before the take, depending on the seed; docs/ENGINE.md gives its cost
+        # the engine alone by default: the start selection (sampling/start.py) costs what
+        # `start_selection_cost` measures, depending on the seed
         motion = pipe.generate(timeline, steps=steps, seed=seed, engine=engine, on_block=on_block,
-                               start_candidates=1)
+                               start_candidates=start_candidates)
         if cuda:
             torch.cuda.synchronize()
         total = time.perf_counter() - t0[0]
@@ -287,6 +287,38 @@ def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1):
         if best is None or r["total_s"] < best["total_s"]:
             best = dict(r, joints=motion.joints, latents=motion.state.latents.clone())
     return best
+
+
+class _ForcedScores:
+    """A start score that answers from a list (random weights draw no meaningful bodies to score)."""
+
+    def __init__(self, values):
+        self.values = list(values)
+
+    def __call__(self, _latents):
+        return self.values.pop(0)
+
+
+def start_selection_cost(pipe, timeline, *, steps, engine, plain: dict, rejected=(0, 1, 3)) -> dict:
+    """What the start selection adds to a new take: the take with its first draw clean (the probe's one
+    decode, and the first block held back until the first `start_blocks` blocks are clean) and with
+    1 and 3 draws rejected before a clean one (the score is forced). `plain`: the same take without the
+    selection (timed_generate's row)."""
+    out = {"frames": plain["frames"], "blocks_scored": pipe.config.sampler.start_blocks,
+           "plain_total_s": plain["total_s"], "plain_first_block_s": plain["first_block_s"]}
+    for n in rejected:
+        # shadows the method for this run; one candidate to spare (start_candidates 1 turns it off)
+        pipe.start_score = _ForcedScores([1.0] * n + [0.0])
+        try:
+            r = timed_generate(pipe, timeline, steps=steps, engine=engine, repeat=1, start_candidates=n + 2)
+        finally:
+            del pipe.start_score
+        out[f"rejected_{n}"] = {"total_s": r["total_s"], "first_block_s": r["first_block_s"],
+                                "extra_s": round(r["total_s"] - plain["total_s"], 4)}
+    n_max = max(rejected)
+    out["per_rejected_draw_s"] = round((out[f"rejected_{n_max}"]["total_s"] - out["rejected_0"]["total_s"])
+                                       / max(1, n_max), 4)
+    return out
 
 
 def _naive_factory(pipe, counter):
@@ -545,6 +577,11 @@ def bench_preset(name: str, a) -> dict:
         "fp32_wall_vs_flop_cap": round(naive["total_s"] / fp["total_s"] / flop_ratio, 3),
         f"{best_label}_wall": round(naive["total_s"] / main_run["total_s"], 2)}
 
+    # -- the start selection's cost on a new take (not in the figures above) -------------------------
+    _log(f"  {name}: {f} frames, cached {best_label}, with the start selection (forced scores)")
+    res["start_selection"] = start_selection_cost(pipe, _timeline(f, None), steps=steps, engine=engines[best_label],
+                                                  plain=main_run)
+
     # -- timeline length and caption density: in a fresh process that holds only the chosen engine,
     #    so that its peak RSS is what a user's process needs (text encoder included) ------------------
     res["engine_weight_mb"] = round(engines[best_label].weight_bytes() / 2 ** 20, 1)
@@ -693,6 +730,12 @@ def table(report: dict) -> str:
         c = r["cached_vs_naive"]
         lines.append(f"cached vs naive at {c['frames']} frames: wall x{c['fp32_wall']} (fp32), cpu x{c['fp32_cpu']}, "
                      f"FLOPs x{c['flop_ratio']} ({c['fp32_wall_vs_flop_cap']} of the cap)")
+        if "start_selection" in r:
+            ss = r["start_selection"]
+            lines.append(f"start selection at {ss['frames']} frames ({ss['blocks_scored']} blocks scored): first draw "
+                         f"clean {ss['rejected_0']['total_s']:.3f} s (first block {ss['rejected_0']['first_block_s']:.3f} s) "
+                         f"against {ss['plain_total_s']:.3f} s ({ss['plain_first_block_s']:.3f} s) without; "
+                         f"+{ss['per_rejected_draw_s']:.3f} s per draw rejected")
         if "scaling" in r:
             for f, v in r["scaling"].items():
                 lines.append(f"  {f:>5s} frames, {v['captions']} captions: {v['ms_per_frame']:.2f} ms/frame "
