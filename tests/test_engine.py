@@ -316,8 +316,8 @@ def test_bench_cli_smoke(capsys, tmp_path):
     assert [v["captions"] for v in dens.values()] == [1, 2, 5]
     assert [v["segments"] for v in dens.values()] == [1, 2, 5]       # one fresh cache per caption
     sel = run["start_selection"]                        # a new take's start selection, forced scores
-    assert sel["blocks_scored"] == 6 and sel["frames"] == run["runs"]["cached_fp32_48"]["frames"]
-    assert all(sel[f"rejected_{n}"]["total_s"] > 0 for n in (0, 1, 3))
+    assert sel["blocks_scored"] == 4 and sel["frames"] == run["runs"]["cached_fp32_48"]["frames"]
+    assert all(sel[k]["total_s"] > 0 for k in ("rejected_0", "rejected_1", "rejected_3", "rejected_1_at_first_block"))
     assert "per_rejected_draw_s" in sel
 
 
@@ -339,8 +339,9 @@ def test_start_selection_cost_forces_the_draws(monkeypatch):
     plain = bench.timed_generate(pipe, bench._timeline(48, None), steps=2, engine=eng)
     out = bench.start_selection_cost(pipe, bench._timeline(48, None), steps=2, engine=eng, plain=plain,
                                      rejected=(0, 2))
-    assert set(out) >= {"rejected_0", "rejected_2", "per_rejected_draw_s", "plain_total_s"}
-    assert [m.values for m in made] == [[], []]         # 1 and 3 draws scored: every value used
+    assert set(out) >= {"rejected_0", "rejected_2", "rejected_1_at_first_block", "per_rejected_draw_s"}
+    assert out["blocks_scored"] == 4                    # 48 frames: 4 blocks, fewer than start_blocks
+    assert [m.values for m in made] == [[], [], []]     # every forced score used: no draw more, none fewer
     assert "start_score" not in vars(pipe)              # the method is the pipeline's own again
 
 

@@ -23,15 +23,17 @@ def pipe(open_pipe):          # conftest: the tiny config, random weights everyw
 
 
 class Scores:
-    """A score function that answers from a list, one value per call, and counts the calls."""
+    """A score function that answers from a list, one value per call (then `rest`), and counts the calls."""
 
-    def __init__(self, values):
-        self.values, self.calls, self.seen = list(values), 0, []
+    def __init__(self, values, rest=None):
+        self.values, self.rest, self.calls, self.seen = list(values), rest, 0, []
 
     def __call__(self, latents):
         assert latents.shape[0] == 2 and latents.shape[1] % 3 == 0    # whole blocks of both people
         self.calls += 1
         self.seen.append(latents.clone())
+        if self.calls > len(self.values) and self.rest is not None:
+            return self.rest
         return self.values[self.calls - 1]
 
 
@@ -49,9 +51,10 @@ def test_block_noise_variants():
 
 
 def test_choose_start_keeps_the_first_clean_variant(pipe):
-    """Each candidate is the segment's own run, probed once its first blocks are clean: a clean one runs
-    on and is returned (drawn once), a dirty one is abandoned there without delivering a block; the last
-    candidate runs on when it is the best so far, otherwise the best is run again."""
+    """Each candidate is the segment's own run, probed as each of its first blocks becomes clean: a run
+    clean over them runs on and is returned (drawn once), a run is abandoned at the first block that
+    scores above 0 without delivering a block; with no clean run the one whose bodies met latest is
+    kept (the last candidate runs on when it is that one, otherwise it is run again)."""
     tl = parse_timeline({"segments": SEGS[:1]})
     cond = text_condition(pipe.encode_text, tl.segments[0])
     spec = SegmentSpec(0, 4)
@@ -62,9 +65,14 @@ def test_choose_start_keeps_the_first_clean_variant(pipe):
                               spec, start_variant=v, **kw)
 
     want = {v: full(v) for v in range(4)}
-    for values, best, tried, runs in (([0.0], 0, 1, 1), ([2.0, 0.0], 1, 2, 2), ([3.0, 1.0, 0.0, 0.0], 2, 3, 3),
-                                      ([3.0, 1.0, 1.0, 2.0], 1, 4, 5), ([1.0, 1.0, 1.0, 1.0], 0, 4, 5),
-                                      ([3.0, 2.0, 2.5, 0.5], 3, 4, 4)):
+    # per candidate, the scores of its first 1 or 2 blocks
+    cases = (([[0.0, 0.0]], 0, 1),
+             ([[2.0], [0.0, 0.0]], 1, 2),
+             ([[0.0, 3.0], [1.0], [0.0, 0.0]], 2, 3),
+             ([[1.0], [0.0, 2.0], [3.0], [0.0, 1.0]], 1, 5),      # none clean; 1 met latest, run again
+             ([[1.0], [2.0], [1.0], [0.0, 5.0]], 3, 4))            # none clean; the last met latest: kept
+    for per_candidate, best, runs in cases:
+        values = [v for c in per_candidate for v in c]
         s, calls, delivered, counts = Scores(values), [], [], []
 
         def run(v, probe, step):
@@ -72,16 +80,21 @@ def test_choose_start_keeps_the_first_clean_variant(pipe):
             got = []
             delivered.append(got)
             return sample_segment(Denoiser(pipe.dit, cond, uncond_text(*cond), 2.0),
-                                 torch.zeros(2, 0, kw["latent_dim"]), spec, start_variant=v, probe=probe,
-                                 on_block=lambda b, z: got.append(b), on_step=lambda i, _n: step(i), **kw)
+                                  torch.zeros(2, 0, kw["latent_dim"]), spec, start_variant=v, probe=probe,
+                                  on_block=lambda b, z: got.append(b), on_step=lambda i, _n: step(i), **kw)
 
-        variant, scores, z = choose_start(run, spec, s, 4, blocks=2, steps=3, stagger=1, on_step=counts.append)
-        assert (variant, s.calls, scores) == (best, tried, values[:tried])
+        variant, scores, looked, z = choose_start(run, spec, s, 4, blocks=2, steps=3, stagger=1,
+                                                  on_step=counts.append)
+        assert variant == best and s.calls == len(values)
+        assert scores == [c[-1] for c in per_candidate] and looked == [len(c) for c in per_candidate]
         assert len(calls) == runs and calls[-1] == best
         assert torch.equal(z, want[best])                       # the kept run is the plain run of its variant
         assert delivered == [[]] * (runs - 1) + [[0, 1, 2, 3]]  # abandoned runs delivered nothing
-        for v, got in enumerate(s.seen):                        # each scored its own first 2 blocks
-            assert torch.equal(got, want[v][:, :6])
+        i = 0
+        for v, c in enumerate(per_candidate):                   # each scored its own first blocks
+            for k in range(1, len(c) + 1):
+                assert torch.equal(s.seen[i], want[v][:, :3 * k])
+                i += 1
         per = (2 - 1) * 1 + 3                                   # iterations until 2 blocks are clean
         assert counts == sorted(counts) and counts[-1] == 4 * per + (4 - 1) * 1 + 3
     with pytest.raises(ValueError, match="start_candidates"):
@@ -94,29 +107,30 @@ def test_choose_start_keeps_the_first_clean_variant(pipe):
 
 @pytest.mark.parametrize("cached", [False, True], ids=["uncached", "engine"])
 def test_the_chosen_first_block_is_the_takes_own(pipe, monkeypatch, cached):
-    """A start that scores clean keeps the take bit for bit; a rejected one is replaced by the variant
-    whose first blocks, drawn alone, are exactly the take's first blocks (under the simultaneous mask a
-    block sees nothing after it), and the rest of the take follows from them."""
+    """A start that scores clean keeps the take bit for bit; a rejected one is replaced by the take
+    drawn with the next variant (its first segment equals the plain run of that variant), and Extend
+    continues the chosen take exactly."""
     plain = gen(pipe, start_candidates=1, cached=cached)
     assert "start" not in plain.state.meta
-    monkeypatch.setattr(pipe, "start_score", Scores([0.0]))
+    monkeypatch.setattr(pipe, "start_score", Scores([], rest=0.0))
     kept = gen(pipe, start_candidates=4, cached=cached)
     assert np.array_equal(kept.joints, plain.joints)
-    assert kept.state.meta["start"] == {"variant": 0, "scores": [0.0]}
-    monkeypatch.setattr(pipe, "start_score", Scores([5.0, 0.0]))
+    # the 0.8 s segment has 2 blocks (fewer than start_blocks): both were scored
+    assert kept.state.meta["start"] == {"variant": 0, "scores": [0.0], "blocks": [2]}
+    monkeypatch.setattr(pipe, "start_score", Scores([0.0, 5.0], rest=0.0))     # met in the second block
     moved = gen(pipe, start_candidates=4, cached=cached)
-    assert moved.state.meta["start"] == {"variant": 1, "scores": [5.0, 0.0]}
+    assert moved.state.meta["start"] == {"variant": 1, "scores": [5.0, 0.0], "blocks": [2, 2]}
     assert np.abs(moved.joints - plain.joints).max() > 1e-3
     cond = text_condition(pipe.encode_text, parse_timeline({"segments": SEGS[:1]}).segments[0])
     alone = sample_segment(Denoiser(pipe.dit, cond, uncond_text(*cond), pipe.config.sampler.cfg_scale),
                            torch.zeros(2, 0, pipe.dit.cfg.latent_dim), SegmentSpec(0, 2), block_size=3,
                            latent_dim=pipe.dit.cfg.latent_dim, steps=3, stagger=pipe.config.sampler.stagger,
                            window_blocks=6, seed=3, start_variant=1)
-    # the 0.8 s segment has 2 blocks (fewer than start_blocks, 3): the whole segment was scored
     assert torch.allclose(moved.state.latents[:, :6], alone, atol=1e-5)
     # Extend never selects (the first block is made) and continues the chosen take exactly
-    monkeypatch.setattr(pipe, "start_score", Scores([5.0, 0.0]))
+    monkeypatch.setattr(pipe, "start_score", Scores([5.0], rest=0.0))           # met in the first block
     first = gen(pipe, SEGS[:1], start_candidates=4, cached=cached)
+    assert first.state.meta["start"] == {"variant": 1, "scores": [5.0, 0.0], "blocks": [1, 2]}
     monkeypatch.setattr(pipe, "start_score", Scores([]))              # called on Extend: an IndexError
     rest = pipe.generate(parse_timeline({"segments": SEGS[1:]}), steps=3, cleanup=False, cached=cached,
                          state=RolloutState.from_bytes(first.state.to_bytes()))
@@ -130,18 +144,19 @@ def test_the_score_sees_the_takes_own_first_blocks(pipe, monkeypatch, mask):
     seg = {"text": "lead and follow", "seconds": 3.0, "mask": mask}
     if mask == "leader_follower":
         seg["delta"] = 2
-    s = Scores([5.0, 0.0])
+    s = Scores([5.0], rest=0.0)
     monkeypatch.setattr(pipe, "start_score", s)
     m = gen(pipe, [seg], start_candidates=3)
-    assert m.state.meta["start"]["variant"] == 1
-    n = s.seen[1].shape[1]
-    assert n == 3 * pipe.config.sampler.start_blocks < m.state.latents.shape[1]
-    assert torch.equal(s.seen[1], m.state.latents[:, :n])
+    sb = pipe.config.sampler.start_blocks
+    assert m.state.meta["start"] == {"variant": 1, "scores": [5.0, 0.0], "blocks": [1, sb]}
+    assert 3 * sb < m.state.latents.shape[1]
+    for k, seen in enumerate(s.seen[1:], start=1):          # the kept run's first 1 .. sb blocks
+        assert torch.equal(seen, m.state.latents[:, :3 * k])
 
 
 def test_progress_counts_the_selection(pipe, monkeypatch):
     seen = []
-    monkeypatch.setattr(pipe, "start_score", Scores([1.0, 0.0]))
+    monkeypatch.setattr(pipe, "start_score", Scores([1.0], rest=0.0))
     gen(pipe, start_candidates=3, on_progress=lambda d, t: seen.append((d, t)))
     totals = {t for _, t in seen}
     assert len(totals) == 1

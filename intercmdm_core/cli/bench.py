@@ -290,7 +290,8 @@ def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1, start_can
 
 
 class _ForcedScores:
-    """A start score that answers from a list (random weights draw no meaningful bodies to score)."""
+    """A start score that answers from a list, one value per call (random weights draw no meaningful
+    bodies to score)."""
 
     def __init__(self, values):
         self.values = list(values)
@@ -300,21 +301,24 @@ class _ForcedScores:
 
 
 def start_selection_cost(pipe, timeline, *, steps, engine, plain: dict, rejected=(0, 1, 3)) -> dict:
-    """What the start selection adds to a new take: the take with its first draw clean (the probe's one
-    decode, and the first block held back until the first `start_blocks` blocks are clean) and with
-    1 and 3 draws rejected before a clean one (the score is forced). `plain`: the same take without the
-    selection (timed_generate's row)."""
-    out = {"frames": plain["frames"], "blocks_scored": pipe.config.sampler.start_blocks,
+    """What the start selection adds to a new take: the take with its first draw clean (a decode per
+    scored block, and the first block held back until the first `start_blocks` blocks are clean), with
+    n draws rejected at their last scored block before a clean one (the most a rejected draw costs), and
+    with one draw rejected at its first block (the least). The scores are forced. `plain`: the same take
+    without the selection (timed_generate's row)."""
+    m = min(pipe.config.sampler.start_blocks, -(-plain["frames"] // pipe.config.block_frames))
+    out = {"frames": plain["frames"], "blocks_scored": m,
            "plain_total_s": plain["total_s"], "plain_first_block_s": plain["first_block_s"]}
-    for n in rejected:
+    runs = [(f"rejected_{n}", n, [0.0] * (m - 1) + [1.0]) for n in rejected] + [("rejected_1_at_first_block", 1, [1.0])]
+    for key, n, draw in runs:
         # shadows the method for this run; one candidate to spare (start_candidates 1 turns it off)
-        pipe.start_score = _ForcedScores([1.0] * n + [0.0])
+        pipe.start_score = _ForcedScores(draw * n + [0.0] * m)
         try:
             r = timed_generate(pipe, timeline, steps=steps, engine=engine, repeat=1, start_candidates=n + 2)
         finally:
             del pipe.start_score
-        out[f"rejected_{n}"] = {"total_s": r["total_s"], "first_block_s": r["first_block_s"],
-                                "extra_s": round(r["total_s"] - plain["total_s"], 4)}
+        out[key] = {"total_s": r["total_s"], "first_block_s": r["first_block_s"],
+                    "extra_s": round(r["total_s"] - plain["total_s"], 4)}
     n_max = max(rejected)
     out["per_rejected_draw_s"] = round((out[f"rejected_{n_max}"]["total_s"] - out["rejected_0"]["total_s"])
                                        / max(1, n_max), 4)
@@ -735,7 +739,9 @@ def table(report: dict) -> str:
             lines.append(f"start selection at {ss['frames']} frames ({ss['blocks_scored']} blocks scored): first draw "
                          f"clean {ss['rejected_0']['total_s']:.3f} s (first block {ss['rejected_0']['first_block_s']:.3f} s) "
                          f"against {ss['plain_total_s']:.3f} s ({ss['plain_first_block_s']:.3f} s) without; "
-                         f"+{ss['per_rejected_draw_s']:.3f} s per draw rejected")
+                         f"+{ss['per_rejected_draw_s']:.3f} s per draw rejected at its last scored block, "
+                         f"+{ss['rejected_1_at_first_block']['extra_s'] - ss['rejected_0']['extra_s']:.3f} s "
+                         f"for one rejected at its first")
         if "scaling" in r:
             for f, v in r["scaling"].items():
                 lines.append(f"  {f:>5s} frames, {v['captions']} captions: {v['ms_per_frame']:.2f} ms/frame "

@@ -151,9 +151,9 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
     start_candidates > 1 with score_start(latents [2, B, d_z]) -> float: a new take (no state, no
     observed motion) draws its first block from up to that many noises and keeps the first whose first
     `start_blocks` blocks score clean (`start.choose_start`: each candidate is the first segment, run
-    until those blocks are clean and scored there; the one kept runs on, nothing is drawn twice); the
-    variant and the scores go to `state.meta["start"]`, and the progress count includes the selection's
-    iterations.
+    while those blocks become clean and abandoned at the first that scores above 0; the one kept runs
+    on, nothing is drawn twice); the variant, the scores and the blocks each covered go to
+    `state.meta["start"]`, and the progress count includes the selection's iterations.
     """
     bs = model.cfg.block_size
     d = model.cfg.latent_dim
@@ -210,11 +210,11 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
 
         if select and n_seg == 0:
             # the first segment, run per candidate until its first blocks are scored (start.py)
-            variant, scores, new = choose_start(
+            variant, scores, looked, new = choose_start(
                 run, spec, score_start,
                 start_candidates, blocks=start_blocks, steps=steps, stagger=stagger,
                 on_step=(lambda i: on_step(i, total)) if on_step is not None else None)
-            state.meta["start"] = {"variant": variant, "scores": scores}
+            state.meta["start"] = {"variant": variant, "scores": scores, "blocks": looked}
         else:
             new = run(variant)
         state.latents = torch.cat([state.latents, new], dim=1)

@@ -142,10 +142,11 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
     (1 <= window_hop <= window_blocks; 1 = the hard crop; see `view_bottom`). start_variant: the
     noise variant of the take's first block (absolute block 0; `block_noise`), the one the start
     selection chose (`start.choose_start`); every other block keeps its own noise.
-    probe = (m, check): once the segment's first m blocks are clean (min(m, n)), check(their latents
-    [2, m*B, d_z]) runs before anything else; it raises `StartRejected` (or anything else) to abandon the
-    run. Until it has passed, on_block is held back, then fired for those blocks in order, so a run that
-    is abandoned delivers nothing.
+    probe = (m, check): as each of the segment's first m blocks (min(m, n)) becomes clean, check(the
+    clean latents so far [2, k*B, d_z], k = 1 .. m) runs before anything else. It raises
+    `StartRejected` (or anything else) to abandon the run, returns True to pass it at once, or returns
+    False to look at the next block; after the m-th block the run has passed. Until it has, on_block is
+    held back, then fired for the blocks held in order, so a run that is abandoned delivers nothing.
     """
     if stagger < 1:
         raise ValueError(f"stagger: must be >= 1, got {stagger}")
@@ -179,6 +180,7 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
     done = [0] * n
     total = pyramid_iterations(n, steps, stagger)
     held = None                        # blocks finished before the probe has passed
+    probed = 0                         # blocks the probe has looked at
     if probe is not None:
         probe_m, check = min(int(probe[0]), n), probe[1]
         if probe_m < 1:
@@ -236,16 +238,19 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
             else:
                 x[j] = x[j] + dt * vb
             done[j] += 1
-            if done[j] == steps and on_block is not None:
+            if done[j] == steps:
                 if held is None:
-                    on_block(b, x[j])
+                    if on_block is not None:
+                        on_block(b, x[j])
                 else:
-                    held.append(b)
-        if held is not None and done[probe_m - 1] == steps:
-            check(torch.cat(x[:probe_m], dim=1))
-            for b in held:
-                on_block(b, x[b - s0])
-            held = None
+                    held.append(j)          # blocks finish in order: held is 0, 1, ..., j
+        if held is not None and len(held) > probed:
+            probed = len(held)              # block probed - 1 has just become clean: look at it
+            if check(torch.cat(x[:probed], dim=1)) or probed == probe_m:
+                if on_block is not None:
+                    for j in held:
+                        on_block(s0 + j, x[j])
+                held = None
         if on_step is not None:
             on_step(g + 1, total)
     return torch.cat(x, dim=1)
