@@ -303,6 +303,10 @@ def test_bench_cli_smoke(capsys, tmp_path):
     assert all(isinstance(v, bool) for v in flags.values())
     peaks = data["matmul_peak"]
     assert peaks["fp32_square_1024"] > 0 and peaks["memory_read_gbps"] > 0
+    assert data["matmul_peak_measurements"] == 2           # measured again after the latency runs
+    # the roofline used the refreshed peaks, the ones the report holds
+    used = data["matmul_peak_1_thread"] if run["threads"]["chosen"] == 1 else peaks
+    assert run["roofline"]["fp32"]["peak_gflops"] == used["fp32_square_1024"]
     roof = run["roofline"][run["default_precision"]]
     # the memory floor is steps x the engine's weight bytes / the measured bandwidth
     assert roof["first_block_memory_floor_s"] == pytest.approx(
@@ -319,6 +323,12 @@ def test_bench_cli_smoke(capsys, tmp_path):
     assert sel["blocks_scored"] == 4 and sel["frames"] == run["runs"]["cached_fp32_48"]["frames"]
     assert all(sel[k]["total_s"] > 0 for k in ("rejected_0", "rejected_1", "rejected_3", "rejected_1_at_first_block"))
     assert "per_rejected_draw_s" in sel
+
+
+def test_merge_peaks_keeps_the_better_measurement():
+    from intercmdm_core.cli.bench import merge_peaks
+    assert merge_peaks({"fp32": 100.0, "bw": 20.0}, {"fp32": 150.0, "bw": 18.0, "int8": 9.0}) == \
+        {"fp32": 150.0, "bw": 20.0, "int8": 9.0}
 
 
 def test_start_selection_cost_forces_the_draws(monkeypatch):

@@ -171,6 +171,26 @@ def matmul_peak(threads: int, seconds: float = 0.6, device: str = "cpu") -> dict
     return out
 
 
+def merge_peaks(a: dict, b: dict) -> dict:
+    """The better of two peak measurements, per figure: contention on a shared machine only ever
+    lowers a measured peak, so the larger is the better estimate of what the machine can do."""
+    return {k: max(a.get(k, 0.0), b.get(k, 0.0)) for k in {**a, **b}}
+
+
+def refresh_peaks(a) -> None:
+    """Measure the peaks once more (after the latency runs, so minutes after the first measurement)
+    and keep the better of the two per figure (`merge_peaks`)."""
+    import torch
+    if not a.peaks:
+        return
+    secs = 0.2 if a.quick else 0.6
+    same = a.peaks_1 is a.peaks                     # one thread: the same measurement
+    a.peaks = merge_peaks(a.peaks, matmul_peak(a.threads_n, secs, a.device))
+    a.peaks_1 = a.peaks if same else merge_peaks(a.peaks_1, matmul_peak(1, secs, a.device))
+    torch.set_num_threads(a.threads_n)
+    a.peak_measurements += 1
+
+
 class PrecomputedText:
     """Text tokens computed once with the real encoder; `encode` then only looks them up."""
 
@@ -553,6 +573,8 @@ def bench_preset(name: str, a) -> dict:
     res["gflops"] = main_run["gflops"]
     if "peak_gpu_mb" in main_run:
         res["peak_gpu_mb"] = main_run["peak_gpu_mb"]
+    refresh_peaks(a)
+    torch.set_num_threads(threads)
     res["roofline"] = {}
     for label, eng in engines.items():
         run = dict(res["runs"][f"cached_{label}_{lat_frames[-1]}"])
@@ -809,6 +831,7 @@ def cmd_bench(argv):
     a.peaks_1 = (matmul_peak(1, 0.2 if a.quick else 0.6, a.device)
                  if a.threads_n > 1 and not a.scaling_only and a.device == "cpu" else a.peaks)
     torch.set_num_threads(a.threads_n)
+    a.peak_measurements = 1
     a.trained_quality = {}
     if not a.scaling_only:
         _log("quality of the reduced precisions on trained weights (demo checkpoint) ...")
@@ -829,6 +852,9 @@ def cmd_bench(argv):
         r["gflops_vs_peak"] = round(r["gflops"] / peak, 3) if peak else None
         report["configs"].append(r)
     report["machine"]["loadavg_end"] = list(os.getloadavg())
+    # the peaks as refreshed during the runs (the best of the measurements, per figure)
+    report["matmul_peak"], report["matmul_peak_1_thread"] = a.peaks, a.peaks_1
+    report["matmul_peak_measurements"] = a.peak_measurements
     text = json.dumps(report, indent=2)
     if a.out:
         with open(a.out, "w") as f:
