@@ -169,6 +169,26 @@ def test_progress_counts_the_selection(pipe, monkeypatch):
     assert total == plain[0] + 3 * (1 + 3)
 
 
+def test_cancel_during_the_selection_delivers_nothing(pipe, monkeypatch):
+    """Cancelled while a rejected draw runs or while the kept one is still being probed: the generation
+    stops with GenerationCancelled and no block of any draw has reached on_block."""
+    from intercmdm_core.pipeline import GenerationCancelled
+    seg = [{"text": "walk, shake hands", "seconds": 3.0}]             # 8 blocks, 6 of them scored
+    # 3 steps, stagger 1: draw 0 is rejected at its first block (3 iterations), draw 1 is probed over
+    # 6 blocks (8 iterations); cancel in draw 0, and in draw 1 before its probe has passed
+    for stop_after in (1, 6):
+        monkeypatch.setattr(pipe, "start_score", Scores([7.0], rest=0.0))
+        steps, blocks = [0], []
+
+        def cancel(steps=steps, stop_after=stop_after):
+            steps[0] += 1
+            return steps[0] > stop_after
+
+        with pytest.raises(GenerationCancelled):
+            gen(pipe, seg, start_candidates=4, should_cancel=cancel, on_block=lambda *a: blocks.append(a))
+        assert blocks == []
+
+
 def test_no_selection_in_reaction_mode_and_bad_values(pipe, monkeypatch):
     s = Scores([])
     monkeypatch.setattr(pipe, "start_score", s)
