@@ -448,7 +448,6 @@ def latent_scale(vae: TemporalVAE, seqs: list[np.ndarray], device: str) -> float
 # ----------------------------------------------------------------------------- DiT
 
 
-@torch.no_grad()
 def partner_side(crop: np.ndarray) -> float:
     """Where person 2 stands beside person 1 at the first frame of `crop` ([2, F, 262] features): the
     offset of person 2's pelvis along person 1's left (metres; > 0: on person 1's left, < 0: right)."""
@@ -465,6 +464,7 @@ def side_canonical(crop: np.ndarray) -> np.ndarray:
     return mirror_features(crop).astype(crop.dtype) if partner_side(crop) < 0 else crop
 
 
+@torch.no_grad()
 def encode_examples(vae: TemporalVAE, examples: list[Example], scale: float, seq_frames: int,
                     block_frames: int, device: str, *, yaws: int = 1, mirror: bool = False, seed: int = 0,
                     canonical_side: bool = False):
