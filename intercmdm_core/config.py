@@ -93,6 +93,16 @@ class TextConfig:
         return cls(kind="random", dim=16, max_tokens=12)
 
 
+MAX_START_CANDIDATES = 64
+
+
+def check_start_candidates(value, what: str = "start_candidates") -> int:
+    """A start-selection draw count (`sampler.start_candidates`): a whole number from 1 to 64."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_START_CANDIDATES:
+        raise ValueError(f"{what}: must be a whole number from 1 to {MAX_START_CANDIDATES}, got {value!r}")
+    return value
+
+
 @dataclass
 class SamplerConfig:
     """Block-wise flow-matching sampler with the pyramid schedule (section 3.4, A.2)."""
@@ -246,9 +256,7 @@ class InterCMDMConfig:
         if not isinstance(hop, int) or isinstance(hop, bool) or not 1 <= hop <= win:
             raise ValueError(f"config: sampler.window_hop must be a whole number from 1 to "
                              f"sampler.window_blocks ({win}), got {hop!r}")
-        sc = self.sampler.start_candidates
-        if not isinstance(sc, int) or isinstance(sc, bool) or not 1 <= sc <= 64:
-            raise ValueError(f"config: sampler.start_candidates must be a whole number from 1 to 64, got {sc!r}")
+        check_start_candidates(self.sampler.start_candidates, "config: sampler.start_candidates")
         sb = self.sampler.start_blocks
         if not isinstance(sb, int) or isinstance(sb, bool) or not 1 <= sb <= self.sampler.window_blocks:
             raise ValueError(f"config: sampler.start_blocks must be a whole number from 1 to "

@@ -23,7 +23,7 @@ from .motion import features as feat
 from .motion.bodies import joint_in_torso
 from .checkpoint import (CheckpointError, load_checkpoint, load_module_state, model_id, prefixed,
                          save_checkpoint)
-from .config import FPS, FRAMES_PER_LATENT, InterCMDMConfig
+from .config import FPS, FRAMES_PER_LATENT, InterCMDMConfig, check_start_candidates
 from .model.dit import DSCausalDiT
 from .sampling.rollout import RolloutState, rollout, segment_captions
 from .sampling.sampler import GenerationCancelled
@@ -219,9 +219,8 @@ class InterCMDMPipeline:
             raise ValueError(f"cfg_scale: must be a non-negative number, got {cfg_scale}")
         if observed_person not in (1, 2):
             raise ValueError(f"observed_person: must be 1 or 2, got {observed_person}")
-        start_candidates = sc.start_candidates if start_candidates is None else start_candidates
-        if isinstance(start_candidates, bool) or not isinstance(start_candidates, int) or not 1 <= start_candidates <= 64:
-            raise ValueError(f"start_candidates: must be a whole number from 1 to 64, got {start_candidates!r}")
+        start_candidates = check_start_candidates(sc.start_candidates if start_candidates is None
+                                                  else start_candidates)
         bs = self.config.dit.block_size
         obs_latents, transform = None, None
         if state is not None:

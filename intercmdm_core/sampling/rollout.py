@@ -177,9 +177,7 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
     iters = [(c - 1) * stagger + steps for c in counts]
     select = (fresh and obs is None and score_start is not None and start_candidates != 1
               and len(resolved) > 0)
-    first_spec = SegmentSpec(0, counts[0], resolved[0].mask, resolved[0].delta, resolved[0].reactor,
-                             resolved[0].one_way) if select else None
-    pre = selection_iterations(start_candidates, first_spec, start_blocks, steps, stagger) if select else 0
+    pre = selection_iterations(start_candidates, counts[0], start_blocks, steps, stagger) if select else 0
     total, done_before = sum(iters) + pre, pre
     make = denoiser_factory or (lambda cond, unc, w: Denoiser(model, cond, unc, w))
     memo: dict = {}
@@ -191,12 +189,11 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
         cond = (cond[0].to(dev), cond[1].to(dev))
         return cond, (uncond_text(*cond) if cfg_scale != 1.0 else None)
 
-    variant = int(state.meta.get("start", {}).get("variant", 0))
     for n_seg, (seg, count, it) in enumerate(zip(resolved, counts, iters)):
         cond, unc = condition(seg)
         spec = SegmentSpec(state.next_block, count, seg.mask, seg.delta, seg.reactor, seg.one_way)
 
-        def run(v, probe=None, step=None, cond=cond, unc=unc, spec=spec, base=done_before):
+        def run(v=0, probe=None, step=None, cond=cond, unc=unc, spec=spec, base=done_before):
             def step_cb(i, _n):
                 if step is not None:                       # the selection counts its candidates
                     step(i)
@@ -216,7 +213,7 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
                 on_step=(lambda i: on_step(i, total)) if on_step is not None else None)
             state.meta["start"] = {"variant": variant, "scores": scores, "blocks": looked}
         else:
-            new = run(variant)
+            new = run()          # the noise variant is block 0's alone, drawn only in a take's first segment
         state.latents = torch.cat([state.latents, new], dim=1)
         state.segments.append(_segment_dict(seg))
         state.boundaries.append(state.next_block)

@@ -28,15 +28,16 @@ from typing import Callable
 from .sampler import SegmentSpec, StartRejected, pyramid_iterations
 
 
-def probe_iterations(spec: SegmentSpec, blocks: int, steps: int, stagger: int) -> int:
-    """The iterations of the first segment after which its first `blocks` blocks are clean."""
-    return pyramid_iterations(min(blocks, spec.num_blocks), steps, stagger)
+def probe_iterations(num_blocks: int, blocks: int, steps: int, stagger: int) -> int:
+    """The iterations of a first segment of `num_blocks` blocks after which its first `blocks` blocks
+    are clean."""
+    return pyramid_iterations(min(blocks, num_blocks), steps, stagger)
 
 
-def selection_iterations(candidates: int, spec: SegmentSpec, blocks: int, steps: int, stagger: int) -> int:
+def selection_iterations(candidates: int, num_blocks: int, blocks: int, steps: int, stagger: int) -> int:
     """The progress count set aside for the selection: every candidate run up to its probe. The first
     segment's own iterations come after it (a run that passes jumps the count there)."""
-    return candidates * probe_iterations(spec, blocks, steps, stagger)
+    return candidates * probe_iterations(num_blocks, blocks, steps, stagger)
 
 
 def choose_start(run: Callable, spec: SegmentSpec, score: Callable, candidates: int, *, blocks: int,
@@ -60,7 +61,7 @@ def choose_start(run: Callable, spec: SegmentSpec, score: Callable, candidates: 
     if spec.start_block != 0:
         raise ValueError("choose_start: only a take's first block (start_block 0) is chosen")
     m = min(blocks, spec.num_blocks)
-    per = probe_iterations(spec, blocks, steps, stagger)
+    per = probe_iterations(spec.num_blocks, blocks, steps, stagger)
     pre = candidates * per
     scores: list[float] = []
     looked: list[int] = []          # blocks scored per candidate (the first one that met, or m)
