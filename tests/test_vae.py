@@ -361,7 +361,8 @@ def test_velocity_term_charges_jitter_not_a_constant_offset():
 
 def test_body_terms_measure_bone_stretch_and_jitter_in_cm2():
     """bone: the squared bone-length error in cm²; acc: the squared second difference of the joint
-    error, zero for a constant offset or a steady drift, 16 a² for an error flipping ±a every frame."""
+    error, zero for a constant offset or a steady drift, 16 a² for an error flipping ±a every frame;
+    joint: the squared position error in cm², the same for every axis."""
     import torch as _t
     from intercmdm_core.config import VAEConfig as _C
     from intercmdm_core.motion.features import encode
@@ -374,9 +375,14 @@ def test_body_terms_measure_bone_stretch_and_jitter_in_cm2():
     j = np.repeat(rest[None], 9, 0) + np.linspace(0, 0.5, 9)[:, None, None] * np.array([0, 0, 1.0])
     x = _t.as_tensor(encode(j), dtype=_t.float32)[None]                       # [1, 8, 262]
     none = vae.body_terms(x, x)
-    assert float(none["bone"]) == 0.0 and float(none["acc"]) == 0.0
+    assert float(none["bone"]) == 0.0 and float(none["acc"]) == 0.0 and float(none["joint"]) == 0.0
     moved = x.clone()
     moved[..., 0:66] += 0.01                                                   # 1 cm offset of every joint
+    assert float(vae.body_terms(x, moved)["joint"]) == pytest.approx(3.0, rel=1e-4)   # 1² cm² on 3 axes
+    for axis in range(3):                                                      # 2 cm along one axis: 4 cm²
+        one = x.clone()
+        one[..., axis:66:3] += 0.02
+        assert float(vae.body_terms(x, one)["joint"]) == pytest.approx(4.0, rel=1e-4)
     drift = x.clone()
     drift[..., 0:66] += 0.01 * _t.arange(8.0)[None, :, None]                   # a steady drift
     for y in (moved, drift):
@@ -387,6 +393,7 @@ def test_body_terms_measure_bone_stretch_and_jitter_in_cm2():
     flip[..., 0:3] += 0.02 * sign * _t.tensor([1.0, 0, 0])                     # the root jitters ±2 cm in x
     t = vae.body_terms(x, flip)
     assert float(t["acc"]) == pytest.approx(16 * 2.0 ** 2 / 22, rel=1e-4)      # one joint of 22
+    assert float(t["joint"]) == pytest.approx(2.0 ** 2 / 22, rel=1e-4)
     stretch = x.clone().reshape(1, 8, 262)
     p = stretch[..., 0:66].reshape(1, 8, 22, 3)
     p[..., 4, :] += (p[..., 4, :] - p[..., 1, :]) * 0.1                        # left knee: thigh +10 %

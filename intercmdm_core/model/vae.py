@@ -540,7 +540,7 @@ class TemporalVAE(nn.Module):
 
     def body_terms(self, x: torch.Tensor, recon: torch.Tensor, mask: torch.Tensor | None = None
                    ) -> dict[str, torch.Tensor]:
-        """Two errors of the decoded *joints* (262-d features only), in cm², from normalised `x`, `recon`
+        """Three errors of the decoded *joints* (262-d features only), in cm², from normalised `x`, `recon`
         `[N, T, D]` (denormalised here with `self.normalizer`):
 
         - `bone`: the squared error of the 21 bone lengths (joint to parent) of every frame, averaged
@@ -549,6 +549,10 @@ class TemporalVAE(nn.Module):
           `e_{t+1} - 2 e_t + e_{t-1}` with `e = joints(recon) - joints(x)`, averaged over joints and
           triples of real frames. A smooth error (an offset, a drift, a lag) costs nearly nothing; an
           error that changes direction from frame to frame (jitter) costs up to 16 times its size.
+        - `joint`: the squared position error `|e|²` itself, averaged over joints and real frames: the
+          metric error MPJPE measures. The normalised reconstruction term weighs each axis by the inverse
+          variance of the data's *absolute* positions, so a centimetre of height counts some 60 times a
+          centimetre along the walking direction; this term weighs all three alike.
 
         `mask` (optional, bool `[N, T]`, True = real frame) leaves padded frames out.
         """
@@ -560,13 +564,15 @@ class TemporalVAE(nn.Module):
         bone = (_bone_lengths(pr) - _bone_lengths(px)).pow(2).mean(-1)                                             # [..., T]
         e = pr - px
         acc = (e[..., 2:, :, :] - 2 * e[..., 1:-1, :, :] + e[..., :-2, :, :]).pow(2).sum(-1).mean(-1)
+        joint = e.pow(2).sum(-1).mean(-1)                                                # [..., T]
         if mask is None:
-            return {"bone": bone.mean(), "acc": acc.mean()}
+            return {"bone": bone.mean(), "acc": acc.mean(), "joint": joint.mean()}
         m = mask.to(device=x.device, dtype=torch.bool)
         m3 = (m[..., 2:] & m[..., 1:-1] & m[..., :-2]).to(acc.dtype)
         mf = m.to(bone.dtype)
         return {"bone": (bone * mf).sum() / mf.sum().clamp_min(1.0),
-                "acc": (acc * m3).sum() / m3.sum().clamp_min(1.0)}
+                "acc": (acc * m3).sum() / m3.sum().clamp_min(1.0),
+                "joint": (joint * mf).sum() / mf.sum().clamp_min(1.0)}
 
     def loss(self, x, recon, mu, logvar, mask=None, rec_weight: float = 1.0) -> torch.Tensor:
         """Scalar `rec_weight * MSE + kl_weight * KL` (see `loss_terms`)."""
