@@ -352,7 +352,7 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
             fit_seqs = seqs
         vae.set_normalizer(FeatureNormalizer.fit(fit_seqs, root_relative=cfg.vae.root_relative))
     x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)
-    for name in ("vae_bone_weight", "vae_acc_weight", "vae_joint_weight", "vae_latent_noise"):
+    for name in ("vae_bone_weight", "vae_acc_weight", "vae_joint_weight", "vae_floor_weight", "vae_latent_noise"):
         if getattr(tc, name) < 0:
             raise ValueError(f"train.{name} must not be negative")
     vae = vae.to(device)
@@ -387,11 +387,11 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
         recon, mu, logvar = model(x, noise) if tc.vae_decoder_only else model(x)
         terms = vae.loss_terms(x, recon, mu, logvar, mask=mask, feature_weights=weights,
                                vel_weight=tc.vae_vel_weight)
-        if tc.vae_bone_weight > 0 or tc.vae_acc_weight > 0 or tc.vae_joint_weight > 0:
+        body_weights = {k: getattr(tc, f"vae_{k}_weight") for k in ("bone", "acc", "joint", "floor")}
+        if any(w > 0 for w in body_weights.values()):
             body = vae.body_terms(x, recon, mask)
             terms.update(body)
-            terms["loss"] = (terms["loss"] + tc.vae_bone_weight * body["bone"] + tc.vae_acc_weight * body["acc"]
-                             + tc.vae_joint_weight * body["joint"])
+            terms["loss"] = terms["loss"] + sum(w * body[k] for k, w in body_weights.items())
         loss = terms["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -394,6 +394,16 @@ def test_body_terms_measure_bone_stretch_and_jitter_in_cm2():
     t = vae.body_terms(x, flip)
     assert float(t["acc"]) == pytest.approx(16 * 2.0 ** 2 / 22, rel=1e-4)      # one joint of 22
     assert float(t["joint"]) == pytest.approx(2.0 ** 2 / 22, rel=1e-4)
+    assert float(t["floor"]) == 0.0                                            # nothing under the floor
+    # (the data's own joints here are under y = 0, as deep as the decoded ones: no cost, as `none` shows)
+    lifted = j.copy()
+    lifted[..., 1] += 0.01 - lifted[..., 1].min()                              # the lowest joint 1 cm up
+    xl = _t.as_tensor(encode(lifted), dtype=_t.float32)[None]
+    sunk = xl.clone()
+    sunk[..., 1:66:3] -= 0.04                                                  # 4 cm down: the feet 3 cm under
+    depth = np.clip(0.04 - lifted[:8, :, 1], 0, None) * 100.0                   # cm under y = 0
+    t = vae.body_terms(xl, sunk)
+    assert float(t["floor"]) == pytest.approx(float((depth ** 2).mean()), rel=1e-4) and float(t["floor"]) > 0
     stretch = x.clone().reshape(1, 8, 262)
     p = stretch[..., 0:66].reshape(1, 8, 22, 3)
     p[..., 4, :] += (p[..., 4, :] - p[..., 1, :]) * 0.1                        # left knee: thigh +10 %

@@ -540,7 +540,7 @@ class TemporalVAE(nn.Module):
 
     def body_terms(self, x: torch.Tensor, recon: torch.Tensor, mask: torch.Tensor | None = None
                    ) -> dict[str, torch.Tensor]:
-        """Three errors of the decoded *joints* (262-d features only), in cm², from normalised `x`, `recon`
+        """Four errors of the decoded *joints* (262-d features only), in cm², from normalised `x`, `recon`
         `[N, T, D]` (denormalised here with `self.normalizer`):
 
         - `bone`: the squared error of the 21 bone lengths (joint to parent) of every frame, averaged
@@ -553,6 +553,9 @@ class TemporalVAE(nn.Module):
           metric error MPJPE measures. The normalised reconstruction term weighs each axis by the inverse
           variance of the data's *absolute* positions, so a centimetre of height counts some 60 times a
           centimetre along the walking direction; this term weighs all three alike.
+        - `floor`: the squared depth of decoded joints under the floor plane (y = 0) where the data's
+          joint is not, `relu(min(y_data, 0) - y)²`, averaged over joints and real frames. A rigid leg
+          that the decoder makes a little long reaches under the floor; this is its cost.
 
         `mask` (optional, bool `[N, T]`, True = real frame) leaves padded frames out.
         """
@@ -565,14 +568,16 @@ class TemporalVAE(nn.Module):
         e = pr - px
         acc = (e[..., 2:, :, :] - 2 * e[..., 1:-1, :, :] + e[..., :-2, :, :]).pow(2).sum(-1).mean(-1)
         joint = e.pow(2).sum(-1).mean(-1)                                                # [..., T]
+        floor = torch.relu(px[..., 1].clamp_max(0.0) - pr[..., 1]).pow(2).mean(-1)          # [..., T]
         if mask is None:
-            return {"bone": bone.mean(), "acc": acc.mean(), "joint": joint.mean()}
+            return {"bone": bone.mean(), "acc": acc.mean(), "joint": joint.mean(), "floor": floor.mean()}
         m = mask.to(device=x.device, dtype=torch.bool)
         m3 = (m[..., 2:] & m[..., 1:-1] & m[..., :-2]).to(acc.dtype)
         mf = m.to(bone.dtype)
         return {"bone": (bone * mf).sum() / mf.sum().clamp_min(1.0),
                 "acc": (acc * m3).sum() / m3.sum().clamp_min(1.0),
-                "joint": (joint * mf).sum() / mf.sum().clamp_min(1.0)}
+                "joint": (joint * mf).sum() / mf.sum().clamp_min(1.0),
+                "floor": (floor * mf).sum() / mf.sum().clamp_min(1.0)}
 
     def loss(self, x, recon, mu, logvar, mask=None, rec_weight: float = 1.0) -> torch.Tensor:
         """Scalar `rec_weight * MSE + kl_weight * KL` (see `loss_terms`)."""
