@@ -551,7 +551,7 @@ class TemporalVAE(nn.Module):
           error that changes direction from frame to frame (jitter) costs up to 16 times its size.
         - `joint`: the squared position error `|e|²` itself, averaged over joints and real frames: the
           metric error MPJPE measures. The normalised reconstruction term weighs each axis by the inverse
-          variance of the data's *absolute* positions, so a centimetre of height counts some 60 times a
+          variance of the data's *absolute* positions, so a centimetre of height counts some 35 times a
           centimetre along the walking direction; this term weighs all three alike.
         - `floor`: the squared depth of decoded joints under the floor plane (y = 0) where the data's
           joint is not, `relu(min(y_data, 0) - y)²`, averaged over joints and real frames. A rigid leg
