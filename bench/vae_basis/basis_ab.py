@@ -1,12 +1,16 @@
 """A/B of the VAE's position basis, trained from scratch at equal steps (an experiment for the model
 card: docs/NOTES.md, ninth session).
 
-    OMP_NUM_THREADS=1 python bench/vae_basis/basis_ab.py --basis absolute|trajectory --steps 1000 --out DIR
+    OMP_NUM_THREADS=1 python bench/vae_basis/basis_ab.py --basis absolute|trajectory|hybrid --steps 1000 --out FILE
 
 - `absolute`: the 262-d features as the shipped VAE sees them (every joint's absolute position).
 - `trajectory`: joints 1..21 (positions and velocities) relative to the root, the root's height as it
   is and its ground position as a per-frame step (`p[t] - p[t-1]`, 0 at a window's first frame), so
   the decoder integrates the trajectory and a take's start on the ground is given back from outside.
+- `hybrid`: `trajectory` plus the root's absolute ground position (2 more features, 264 in all); the
+  decoded ground trajectory is a complementary filter of the two, `r[t] = b (r[t-1] + step[t]) +
+  (1 - b) abs[t]` (b = `--blend`, 0.9), so the steps carry the detail and the absolute positions
+  pull the drift back; nothing is given from outside.
 Both arms: the same data (every training person of `../shared/data/cmu`, mirrored, body-proportion
 copies ±10 %), windows of 64 frames, per-dimension statistics of their own basis, `VAEConfig.demo()`,
 the normalised reconstruction (positions x16) + 1e-4 KL + the metric joint term 0.002 (cm²), AdamW
@@ -35,8 +39,11 @@ HOLDOUT = ["20_05+21_05", "007_10", "005_16", "006_09", "002_03", "60_12+61_12",
 TRAIN_PROBES = ["18_01+19_01", "60_10+61_10", "002_08", "007_02"]
 
 
+BLEND = 0.9
+
+
 def to_basis(f: torch.Tensor, basis: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """[N, T, 262] features -> (the basis [N, T, 262], the ground start [N, 2] it needs back)."""
+    """[N, T, 262] features -> (the basis [N, T, 262 or 264], the ground start [N, 2] it needs back)."""
     start = f[:, 0, [0, 2]].clone()
     if basis == "absolute":
         return f, start
@@ -49,6 +56,8 @@ def to_basis(f: torch.Tensor, basis: str) -> tuple[torch.Tensor, torch.Tensor]:
     rel = (pos[:, :, 1:] - pos[:, :, :1]).reshape(n, t, 63)
     vrel = (vel[:, :, 1:] - vel[:, :, :1]).reshape(n, t, 63)
     g = torch.cat([root[..., 1:2], step, rel, vel[:, :, 0], vrel, f[..., 132:]], -1)
+    if basis == "hybrid":
+        g = torch.cat([g, root[..., [0, 2]]], -1)
     return g, start
 
 
@@ -57,19 +66,30 @@ def from_basis(g: torch.Tensor, start: torch.Tensor, basis: str) -> torch.Tensor
     n, t = g.shape[:2]
     if basis == "absolute":
         return g[..., :66].reshape(n, t, 22, 3)
-    xz = start[:, None, :] + torch.cumsum(g[..., 1:3], 1)
+    if basis == "hybrid":                            # the complementary filter: no start from outside
+        absolute, rows = g[..., 262:264], []
+        r = absolute[:, 0]
+        for k in range(t):
+            r = absolute[:, 0] if k == 0 else BLEND * (r + g[:, k, 1:3]) + (1 - BLEND) * absolute[:, k]
+            rows.append(r)
+        xz = torch.stack(rows, 1)
+    else:
+        xz = start[:, None, :] + torch.cumsum(g[..., 1:3], 1)
     root = torch.stack([xz[..., 0], g[..., 0], xz[..., 1]], -1)                 # [N, T, 3]
     rel = g[..., 3:66].reshape(n, t, 21, 3) + root[:, :, None]
     return torch.cat([root[:, :, None], rel], 2)
 
 
 def main() -> int:
+    global BLEND
     p = argparse.ArgumentParser()
-    p.add_argument("--basis", choices=("absolute", "trajectory"), required=True)
+    p.add_argument("--basis", choices=("absolute", "trajectory", "hybrid"), required=True)
+    p.add_argument("--blend", type=float, default=BLEND)
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--data", default="cmu:../shared/data/cmu")
     p.add_argument("--out", default=None)
     a = p.parse_args()
+    BLEND = a.blend
     torch.manual_seed(0)
     t0 = time.time()
     pairs, singles = load_examples([a.data], holdout=set(HOLDOUT), bone_aug=0.1)
@@ -77,11 +97,13 @@ def main() -> int:
     seqs = seqs + [mirror_features(s).astype(np.float32) for s in seqs]
     x_all, m_all = vae_windows(seqs, 64, 10)
     g_fit, _ = to_basis(x_all[torch.randperm(len(x_all))[:4000]], a.basis)
-    mean = g_fit.reshape(-1, 262).mean(0)
-    std = g_fit.reshape(-1, 262).std(0).clamp_min(1e-2)
-    w = torch.ones(262)
+    dim = g_fit.shape[-1]
+    mean = g_fit.reshape(-1, dim).mean(0)
+    std = g_fit.reshape(-1, dim).std(0).clamp_min(1e-2)
+    w = torch.ones(dim)
     w[0:66] = 16.0                                   # the positions' part of either basis
-    vae = TemporalVAE(VAEConfig.demo())
+    w[262:] = 16.0                                   # (hybrid) the absolute ground position
+    vae = TemporalVAE(VAEConfig(width=192, in_dim=dim))
     opt = torch.optim.AdamW(vae.parameters(), lr=2e-4)
     gen = torch.Generator().manual_seed(0)
     log = []
@@ -129,7 +151,7 @@ def main() -> int:
 
     held = {n: mpjpe(n) for n in HOLDOUT}
     probes = {n: mpjpe(n) for n in TRAIN_PROBES if n in recs}
-    out = {"basis": a.basis, "steps": a.steps, "held_out": held, "held_out_mean": float(np.mean(list(held.values()))),
+    out = {"basis": a.basis, "blend": a.blend if a.basis == "hybrid" else None, "steps": a.steps, "held_out": held, "held_out_mean": float(np.mean(list(held.values()))),
            "training_probes": probes, "log": log, "wall_s": round(time.time() - t0)}
     print(json.dumps(out, indent=1))
     if a.out:
