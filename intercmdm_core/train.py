@@ -352,8 +352,11 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
             fit_seqs = seqs
         vae.set_normalizer(FeatureNormalizer.fit(fit_seqs, root_relative=cfg.vae.root_relative))
     x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)
-    for name in ("vae_bone_weight", "vae_acc_weight", "vae_joint_weight", "vae_floor_weight", "vae_latent_noise"):
-        if getattr(tc, name) < 0:
+    # the weights of `TemporalVAE.body_terms`, by the name of the term
+    body_weights = {k: getattr(tc, f"vae_{k}_weight") for k in ("bone", "acc", "joint", "floor")}
+    for name, value in [*((f"vae_{k}_weight", w) for k, w in body_weights.items()),
+                        ("vae_latent_noise", tc.vae_latent_noise)]:
+        if value < 0:
             raise ValueError(f"train.{name} must not be negative")
     vae = vae.to(device)
     weights = vae_feature_weights(cfg).to(device)
@@ -387,7 +390,6 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
         recon, mu, logvar = model(x, noise) if tc.vae_decoder_only else model(x)
         terms = vae.loss_terms(x, recon, mu, logvar, mask=mask, feature_weights=weights,
                                vel_weight=tc.vae_vel_weight)
-        body_weights = {k: getattr(tc, f"vae_{k}_weight") for k in ("bone", "acc", "joint", "floor")}
         if any(w > 0 for w in body_weights.values()):
             body = vae.body_terms(x, recon, mask)
             terms.update(body)
