@@ -536,3 +536,19 @@ def test_real_salsa_and_new_single_folders(shared_data):
     groups = {s["group"] for s in singles}
     assert groups == {"single_more", "single_mp"} and len(singles) == 15 + 76
     assert all(";" not in s["caption"] and "subject" not in s["caption"] for s in singles)
+
+
+def test_every_cmu_pair_has_a_caption_per_person(shared_data):
+    """Each person of each CMU pair gets captions of their own: the pull-up's A and B say different
+    things; where both do the same (the handshake, the synchronized walks, the squats) the phrasings
+    are the same for both, and none of them speaks of two people."""
+    pairs = cmu.load_cmu_pairs(shared_data / "cmu", with_features=False)
+    assert len(pairs) == 5
+    for r in pairs:
+        assert r["captions1"] and r["captions2"], r["name"]
+        assert not any("two people" in c for c in r["captions1"] + r["captions2"]), r["name"]
+    by_caption = {r["caption"]: r for r in pairs}
+    pull = by_caption["pull up (B sits, A pulls B up)"]
+    assert set(pull["captions1"]).isdisjoint(pull["captions2"])
+    squats = by_caption["alternating squats"]
+    assert squats["captions1"] == squats["captions2"] and all("squat" in c for c in squats["captions1"])

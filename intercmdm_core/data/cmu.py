@@ -72,15 +72,21 @@ def _f32(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float32)
 
 
-# Phrasings of the CMU pair descriptions (the first one of each is the description itself), and the
-# A/B split where the description names A and B. Keys: the PAIRS.tsv description.
+# Phrasings of the CMU pair descriptions (the first one of each is the description itself), and each
+# person's own caption: the A/B split where the description names A and B, and where both people do the
+# same thing (the handshake, the synchronized walk, the squats) what each one does, the same phrasings
+# for both. Keys: the PAIRS.tsv description.
 PAIR_CAPTIONS = {
     "walk, shake hands": (
         ["walk, shake hands", "two people walk up to each other and shake hands",
-         "a handshake greeting", "two people greet each other with a handshake"], None, None),
+         "a handshake greeting", "two people greet each other with a handshake"],
+        ["a person walks up to the other and shakes hands", "a person greets the other with a handshake"],
+        ["a person walks up to the other and shakes hands", "a person greets the other with a handshake"]),
     "synchronized walk": (
         ["synchronized walk", "two people walk side by side", "two people walk together in step",
-         "two people walk forward side by side"], None, None),
+         "two people walk forward side by side"],
+        ["a person walks forward", "a person walks beside the other, in step"],
+        ["a person walks forward", "a person walks beside the other, in step"]),
     "pull up (B sits, A pulls B up)": (
         ["pull up (B sits, A pulls B up)", "one person pulls the other up from sitting",
          "a person helps a seated person to stand up", "pull up from sitting"],
@@ -88,7 +94,9 @@ PAIR_CAPTIONS = {
         ["a person sits and is pulled up to standing", "a seated person is helped up"]),
     "alternating squats": (
         ["alternating squats", "two people take turns doing squats",
-         "squats facing each other, one after the other", "two people squat in turn"], None, None),
+         "squats facing each other, one after the other", "two people squat in turn"],
+        ["a person squats", "a person does squats in place", "a person squats, taking turns with the other"],
+        ["a person squats", "a person does squats in place", "a person squats, taking turns with the other"]),
 }
 SALSA_CAPTIONS = (
     ["a couple dances salsa, one leading and one following", "two people dance salsa together",
