@@ -414,3 +414,28 @@ def test_cli_long_horizon_precision(tmp_path, capsys):
         assert out["precision"] == precision and out["strategies"]["latent"]["bnb_ratio"] is not None
         joints[precision] = np.load(d / "latent.npz")["joints"]
     assert np.isfinite(joints["int8"]).all() and not np.array_equal(joints["int8"], joints["fp32"])
+
+
+def test_recon_diagnosis_splits_root_pose_and_slow_error():
+    """An offset of the whole body is root error, all of it slow, and no pose error; an error that
+    flips sign every frame is root error too, but hardly any of it slow; a moved hand is pose only."""
+    from intercmdm_core.eval.commands import recon_diagnosis, slow_part
+    rng = np.random.default_rng(0)
+    T = 90
+    ref = rng.normal(size=(T, 22, 3)) * 0.01 + np.linspace(0, 3, T)[:, None, None] * np.array([0, 0, 1.0])
+    ref[..., 1] += 1.0
+    shifted = ref + np.array([0.1, 0.0, 0.0])
+    d = recon_diagnosis(ref, shifted)
+    assert abs(d["root_m"] - 0.1) < 1e-9 and abs(d["root_slow_m"] - 0.1) < 1e-9 and d["pose_m"] < 1e-9
+    sign = np.where(np.arange(T) % 2 == 0, 1.0, -1.0)[:, None, None]
+    flip = ref + sign * np.array([0.1, 0.0, 0.0])
+    d = recon_diagnosis(ref, flip)
+    assert abs(d["root_m"] - 0.1) < 1e-9 and d["root_slow_m"] < 0.015 and d["pose_m"] < 1e-9
+    hand = ref.copy()
+    hand[:, 20, 0] += 0.22
+    d = recon_diagnosis(ref, hand)
+    assert d["root_m"] < 1e-9 and abs(d["pose_m"] - 0.22 / 22) < 1e-9
+    # the moving average itself: a constant stays, a ramp stays away from the edges
+    ramp = np.arange(50, dtype=float)[:, None] * np.ones((1, 2))
+    avg = slow_part(ramp, 5)
+    assert avg.shape == ramp.shape and np.allclose(avg[2:-2], ramp[2:-2])
