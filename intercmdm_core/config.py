@@ -145,6 +145,9 @@ class TrainConfig:
     delta_max: int = 30
     swap_prob: float = 0.5
     own_caption_prob: float = 0.5  # examples with per-person captions: share of steps that use them
+    # also the per-person captions of the CMU pairs whose two people do the same thing (the same
+    # phrasings for both: handshake, synchronized walks, squats); off = the data demo v4 was trained on
+    symmetric_own_captions: bool = False
     # DiT: weight of the torso-intrusion term (train.torso_intrusion; docs/DESIGN.md, "Training"): the
     # clean latents the DiT's prediction implies are decoded, and a joint may come no closer to the
     # other's torso joints than it does in the decoded truth (nor than 0.10 m). 0: the paper's loss.

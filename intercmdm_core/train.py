@@ -87,10 +87,14 @@ class Example:
     leader: int | None = None     # 1: person 1 leads (not swapped under the leader-follower mask)
 
 
-def _record_examples(r: dict, forced_kind: str | None = None) -> list:
-    """One Example per phrasing of a CMU record's caption; per-person captions cycle along."""
+def _record_examples(r: dict, forced_kind: str | None = None, symmetric_own: bool = True) -> list:
+    """One Example per phrasing of a CMU record's caption; per-person captions cycle along. Without
+    `symmetric_own`, per-person captions that are the same for both people are left out (the shared
+    caption then serves both, as for a record without per-person captions)."""
     shared = r.get("captions") or [r["caption"]]
     c1, c2 = r.get("captions1"), r.get("captions2")
+    if not symmetric_own and c1 and c2 and list(c1) == list(c2):
+        c1 = c2 = None
     return [Example(r["features"], cap, forced_kind, r["name"],
                     c1[i % len(c1)] if c1 else None, c2[i % len(c2)] if c2 else None,
                     r.get("group", ""), r.get("leader"))
@@ -103,14 +107,16 @@ def _bone_scales(rng: np.random.Generator, spread: float) -> dict:
 
 def load_examples(specs: list[str], *, holdout: set[str] = frozenset(), independent_pairs: int = 0,
                   seed: int = 0, seq_frames: int = 300, smplx_model: str | None = None,
-                  bone_aug: float = 0.0):
+                  bone_aug: float = 0.0, symmetric_own_captions: bool = False):
     """Parse `--data` specs into (pairs, singles) lists of Example. Held-out names are dropped.
 
     CMU: the real pairs and the salsa trials (one Example per phrasing of the caption, with the
     per-person captions), the single clips of every single folder, and `independent_pairs` pairs of
-    two unrelated single clips. `bone_aug` > 0 adds, for every CMU person, one copy loaded with its
-    legs, arms and torso scaled by factors drawn within 1 +- bone_aug (`bvh.scaled_skeleton`), as
-    extra single-person sequences (for the VAE)."""
+    two unrelated single clips. The pairs' per-person captions that are the same for both people (the
+    symmetric pairs) are used only with `symmetric_own_captions` (`train.symmetric_own_captions`).
+    `bone_aug` > 0 adds, for every CMU person, one copy loaded with its legs, arms and torso scaled by
+    factors drawn within 1 +- bone_aug (`bvh.scaled_skeleton`), as extra single-person sequences (for
+    the VAE)."""
     pairs, singles = [], []
     for spec in specs:
         if ":" not in spec:
@@ -121,7 +127,7 @@ def load_examples(specs: list[str], *, holdout: set[str] = frozenset(), independ
             from .data.cmu import load_cmu_pairs, load_cmu_salsa, load_cmu_singles
             for r in load_cmu_pairs(path) + load_cmu_salsa(path):
                 if r["name"] not in holdout:
-                    pairs += _record_examples(r)
+                    pairs += _record_examples(r, symmetric_own=symmetric_own_captions)
             single_recs = [r for r in load_cmu_singles(path) if r["name"] not in holdout]
             singles += [Example(r["features"], r["caption"], None, r["name"], group=r.get("group", ""))
                         for r in single_recs]
@@ -813,7 +819,8 @@ def cmd_train_dit(argv):
     cfg = load_config(a.preset, a.config, a.set)
     holdout = {h for h in a.holdout.split(",") if h}
     pairs, _ = load_examples(a.data, holdout=holdout, independent_pairs=a.independent_pairs, seed=a.seed,
-                             seq_frames=cfg.train.seq_frames, smplx_model=a.smplx_model)
+                             seq_frames=cfg.train.seq_frames, smplx_model=a.smplx_model,
+                             symmetric_own_captions=cfg.train.symmetric_own_captions)
     if not pairs:
         raise ValueError("--data: no two-person training examples found")
     steps = a.steps or _steps_from_epochs(len(pairs), cfg.train.batch_size, cfg.train.epochs)

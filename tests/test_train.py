@@ -355,3 +355,25 @@ def test_dit_training_with_the_intrusion_term(tmp_path):
     with pytest.raises(ValueError, match="intrusion_weight"):
         train_dit(tiny_cfg(intrusion_weight=-1.0), str(vae_out / "final"), exs, tmp_path / "bad", steps=1,
                   progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))
+
+
+def test_symmetric_per_person_captions_only_when_asked():
+    """A pair whose per-person captions are the same for both people gives them to its Examples only
+    with `symmetric_own`; a pair whose people differ (the pull-up, salsa) always does."""
+    from intercmdm_core.train import _record_examples
+    feats = np.zeros((2, 8, 262), np.float32)
+    same = {"features": feats, "caption": "squats", "captions": ["squats", "two people squat"],
+            "captions1": ["a person squats"], "captions2": ["a person squats"], "name": "a+b"}
+    off = _record_examples(same, symmetric_own=False)
+    on = _record_examples(same, symmetric_own=True)
+    assert len(off) == len(on) == 2
+    assert all(e.caption1 is None and e.caption2 is None for e in off)
+    assert all(e.caption1 == e.caption2 == "a person squats" for e in on)
+    differ = dict(same, captions1=["a person pulls"], captions2=["a person is pulled up"])
+    for e in _record_examples(differ, symmetric_own=False):
+        assert (e.caption1, e.caption2) == ("a person pulls", "a person is pulled up")
+
+
+def test_symmetric_own_captions_is_off_by_default():
+    """The default reproduces the data demo v4 was trained on."""
+    assert InterCMDMConfig().train.symmetric_own_captions is False
