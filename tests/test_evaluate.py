@@ -419,7 +419,8 @@ def test_cli_long_horizon_precision(tmp_path, capsys):
 def test_recon_diagnosis_splits_root_pose_and_slow_error():
     """An offset of the whole body is root error, all of it slow, and no pose error; an error that
     flips sign every frame is root error too, but hardly any of it slow; a moved hand is pose only."""
-    from intercmdm_core.eval.commands import recon_diagnosis, slow_part
+    from intercmdm_core.eval.commands import recon_diagnosis
+    from intercmdm_core.eval.metrics import slow_part
     rng = np.random.default_rng(0)
     T = 90
     ref = rng.normal(size=(T, 22, 3)) * 0.01 + np.linspace(0, 3, T)[:, None, None] * np.array([0, 0, 1.0])

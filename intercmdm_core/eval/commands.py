@@ -140,23 +140,9 @@ DIAGNOSIS_KEYS = ("jitter_m_s2", "skating_m_s", "limb_length_variation", "limb_l
                   "floor_penetration_share", "joint_in_torso_share", "pelvis_gap_min_m")
 
 
-#: frames of the moving average that splits the root's error into a slow part and the rest
-SLOW_FRAMES = 31
-
-
-def slow_part(x, frames: int = SLOW_FRAMES) -> np.ndarray:
-    """The centred moving average of `x [..., T, C]` over `frames` frames along T (edges repeated)."""
-    x = np.asarray(x, np.float64)
-    h = frames // 2
-    pad = [(0, 0)] * (x.ndim - 2) + [(h, h), (0, 0)]
-    c = np.cumsum(np.pad(x, pad, mode="edge"), axis=-2)
-    c = np.concatenate([np.zeros_like(c[..., :1, :]), c], axis=-2)
-    return (c[..., 2 * h + 1:, :] - c[..., :-2 * h - 1, :]) / (2 * h + 1)
-
-
 def recon_diagnosis(ref, dec) -> dict:
     """Where the round-trip error comes from: the root trajectory (`root_m`, MPJPE of the pelvis), how
-    much of it is slow (`root_slow_m`: the mean size of the pelvis error's `SLOW_FRAMES`-frame moving
+    much of it is slow (`root_slow_m`: the mean size of the pelvis error's `metrics.SLOW_FRAMES`-frame moving
     average; near `root_m` when the error is an offset or a drift, near 0 when it flips from frame to
     frame), the pose relative to the root (`pose_m`), and the `DIAGNOSIS_KEYS` statistics of
     `eval physics` on the data (`real`) and on the round trip (`recon`)."""
@@ -164,7 +150,7 @@ def recon_diagnosis(ref, dec) -> dict:
     ref, dec = np.asarray(ref, np.float64), np.asarray(dec, np.float64)
     rel = lambda x: x - x[..., :1, :]                                       # noqa: E731
     stats = {k: physics_stats(x) for k, x in (("real", ref), ("recon", dec))}
-    slow = float(np.linalg.norm(slow_part(dec[..., 0, :] - ref[..., 0, :]), axis=-1).mean())
+    slow = float(np.linalg.norm(M.slow_part(dec[..., 0, :] - ref[..., 0, :]), axis=-1).mean())
     return {"root_m": M.mpjpe(dec[..., :1, :], ref[..., :1, :]), "root_slow_m": slow,
             "pose_m": M.mpjpe(rel(dec), rel(ref)),
             **{k: {key: v[key] for key in DIAGNOSIS_KEYS} for k, v in stats.items()}}

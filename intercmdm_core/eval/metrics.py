@@ -424,3 +424,17 @@ def mpjpe(a, b) -> float:
     if a.ndim < 2 or a.shape[-1] != 3:
         raise ValueError(f"a: expected [..., J, 3], got shape {a.shape}")
     return float(np.linalg.norm(a - b, axis=-1).mean())
+
+
+#: frames of the moving average that `slow_part` takes by default (`eval recon`'s `root_slow_m`)
+SLOW_FRAMES = 31
+
+
+def slow_part(x, frames: int = SLOW_FRAMES) -> np.ndarray:
+    """The centred moving average of `x [..., T, C]` over `frames` frames along T (edges repeated)."""
+    x = np.asarray(x, np.float64)
+    h = frames // 2
+    pad = [(0, 0)] * (x.ndim - 2) + [(h, h), (0, 0)]
+    c = np.cumsum(np.pad(x, pad, mode="edge"), axis=-2)
+    c = np.concatenate([np.zeros_like(c[..., :1, :]), c], axis=-2)
+    return (c[..., 2 * h + 1:, :] - c[..., :-2 * h - 1, :]) / (2 * h + 1)
