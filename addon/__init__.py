@@ -177,7 +177,7 @@ class INTERCMDM_PT_main(_Base, Panel):
             layout.label(text=f"Take {take.name}: {take.frames / timeline_io.FPS:.2f} s from frame "
                               f"{take.start_frame} at {take.fps:g} fps, {take.segments_done} segments", icon="ACTION")
             if take.start_variant > 0:
-                layout.label(text=f"Start: draw {take.start_variant + 1} of its first block (the seed's own "
+                layout.label(text=f"Start: draw {take.start_variant + 1} of its first segment (the seed's own "
                                   "put one body inside the other)", icon="INFO")
         warnings = [w for w in take.warnings.splitlines() if w.strip()] if take.name else []
         if warnings:

@@ -112,9 +112,9 @@ class INTERCMDM_PG_take(PropertyGroup):
     checkpoint: StringProperty(name="Checkpoint")
     seed: IntProperty(name="Seed")
     start_variant: IntProperty(name="Start draw", default=-1, min=-1,
-                               description="The start selection's choice for this take: 0 = the seed's own "
-                               "first block, k = its k-th other draw (the seed's own put a body inside the "
-                               "other); -1: not selected (Start draws 1). Extend keeps it")
+                               description="The draw selection's choice for this take's first segment: 0 = "
+                               "the seed's own draw, k = its k-th other draw (the seed's own put a body inside "
+                               "the other); -1: not selected (Draws 1). Extend keeps it")
     joints: PointerProperty(name="Joints", type=bpy.types.Text,
                             description="Text datablock holding the take's joints (zlib + base64 float32 "
                             "[2, T, 22, 3])")
@@ -146,10 +146,10 @@ class INTERCMDM_PG_scene(PropertyGroup):
     cfg_scale: FloatProperty(name="CFG scale", description="Classifier-free guidance scale (1: none)",
                              default=2.0, min=0.0, soft_max=6.0, max=20.0)
     seed: IntProperty(name="Seed", description="Random seed of the noise", default=0, min=0)
-    start_candidates: IntProperty(name="Start draws", default=8, min=1, max=16,
-                                  description="A new take draws its first block (which decides where the two "
-                                  "people start) up to this many times and keeps the first where neither body "
-                                  "is inside the other (1: the seed's own draw, always)")
+    start_candidates: IntProperty(name="Draws", default=8, min=1, max=16,
+                                  description="Each segment (of a new take or an Extend) is drawn up to this "
+                                  "many times, and the first draw where neither body is inside the other over "
+                                  "its first 6 s is kept (1: the seed's own draw, always)")
     random_seed: BoolProperty(name="Random", default=False,
                               description="Draw a new seed for every Generate (the seed used is kept with the take)")
     checkpoint: StringProperty(name="Checkpoint", subtype="DIR_PATH", default="",

@@ -103,6 +103,9 @@ def check_start_candidates(value, what: str = "start_candidates") -> int:
     return value
 
 
+MAX_START_BLOCKS = 250         # 100 s: the draw selection scores at most this many blocks of a segment
+
+
 @dataclass
 class SamplerConfig:
     """Block-wise flow-matching sampler with the pyramid schedule (section 3.4, A.2)."""
@@ -117,12 +120,12 @@ class SamplerConfig:
     # once per block (docs/ENGINE.md, "The window"). A config without the field gets this default.
     window_hop: int = 10
     shift: float = 1.0            # time-shift of the flow schedule (1 = uniform steps)
-    # a new take draws its first block (the only one without context, which decides where the two
-    # people start) from up to this many noises and keeps the first whose bodies are not inside each
-    # other over the first start_blocks blocks (sampling/start.py); 1 = off. A seed whose own start
-    # is clean is unchanged.
+    # every segment is drawn from up to this many noises, and the first draw whose bodies are not
+    # inside each other over its first start_blocks blocks is kept (sampling/start.py); 1 = off. A
+    # seed whose own draws are clean is unchanged. 15 blocks = 6 s: scoring only the first 2.4 s (6)
+    # let bodies meet later in the take (the demo model's card, "Draws scored over 6 s").
     start_candidates: int = 8
-    start_blocks: int = 6
+    start_blocks: int = 15
 
     @classmethod
     def base(cls) -> "SamplerConfig":
@@ -134,7 +137,7 @@ class SamplerConfig:
 
     @classmethod
     def tiny(cls) -> "SamplerConfig":
-        return cls(steps=4, stagger=1, cfg_scale=2.0, window_blocks=6, window_hop=2)
+        return cls(steps=4, stagger=1, cfg_scale=2.0, window_blocks=6, window_hop=2, start_blocks=6)
 
 
 @dataclass
@@ -263,9 +266,9 @@ class InterCMDMConfig:
                              f"sampler.window_blocks ({win}), got {hop!r}")
         check_start_candidates(self.sampler.start_candidates, "config: sampler.start_candidates")
         sb = self.sampler.start_blocks
-        if not isinstance(sb, int) or isinstance(sb, bool) or not 1 <= sb <= self.sampler.window_blocks:
+        if not isinstance(sb, int) or isinstance(sb, bool) or not 1 <= sb <= MAX_START_BLOCKS:
             raise ValueError(f"config: sampler.start_blocks must be a whole number from 1 to "
-                             f"sampler.window_blocks ({self.sampler.window_blocks}), got {sb!r}")
+                             f"{MAX_START_BLOCKS}, got {sb!r}")
 
     @property
     def block_frames(self) -> int:

@@ -166,12 +166,21 @@ class InterCMDMPipeline:
         return joints[..., :-1, :, :], rots[..., :-1, :, :, :]
 
     @torch.no_grad()
-    def start_score(self, latents: torch.Tensor) -> float:
-        """The start selection's score of a take's first blocks (DiT-space latents [2, n*B, d_z]): the
+    def start_score(self, latents: torch.Tensor, decoder_state: dict | None = None) -> float:
+        """The draw selection's score of a segment's first blocks (DiT-space latents [2, n*B, d_z]): the
         number of their decoded frames where a joint of one person is inside the other's torso
         (`motion.bodies.joint_in_torso`, the statistic of `eval physics`); 0 = the bodies stand clear.
-        The decoder is causal, so the blocks decoded alone are what the take's decoder makes of them."""
-        joints, _ = self.decode_latents(latents)
+        decoder_state: the take's streaming decoder after the frames before the segment
+        (`StreamingDecoder.state_dict`), or None at a take's start. The decoder is causal, so these
+        are the frames the take's decoder makes of the blocks."""
+        if decoder_state is None:
+            joints, _ = self.decode_latents(latents)
+        else:
+            dec = self.vae.streaming_decoder(batch=2, device=self.device)
+            dec.load_state_dict(decoder_state)
+            f = self.vae.normalizer.denormalize(dec.push(latents.to(self.device) * self.latent_scale))
+            joints, _ = feat.decode(f.double().cpu().numpy())
+            joints = joints[:, :-1]
         return float(joint_in_torso(joints).sum())
 
     # -- the main job -----------------------------------------------------------------------------
@@ -201,11 +210,12 @@ class InterCMDMPipeline:
         state in `state.meta["cleanup"]` holds nothing back, and Extend continues it (blending the seam).
         In reaction mode the observed person is never changed. Only joints are cleaned; `rotations`
         stay the decoder's.
-        start_candidates: a new take draws its first block from up to this many noises and keeps the
-        first whose decoded bodies are not inside each other over its first `sampler.start_blocks`
-        blocks (`start_score`; `sampling/start.py`); default the config's `sampler.start_candidates`
-        (8), 1 = off. Not in reaction mode or Extend.
-        The choice is kept in `motion.state.meta["start"]`.
+        start_candidates: every segment (of a new take or an Extend) is drawn from up to this many
+        noises, and the first draw whose decoded bodies are not inside each other over its first
+        `sampler.start_blocks` blocks is kept (`start_score`; `sampling/start.py`); default the config's
+        `sampler.start_candidates` (8), 1 = off. Not in reaction mode.
+        The choices are kept in `motion.state.meta["draws"]` (a new take's first segment's also in
+        `meta["start"]`).
         Raises GenerationCancelled (with the blocks done so far delivered) and ValueError for bad input.
         """
         sc = self.config.sampler
@@ -284,6 +294,11 @@ class InterCMDMPipeline:
             if cleaner is not None and cleaner.held_frames:
                 emit(cleaner.flush())
 
+        def score(latents):
+            # a segment's draw, scored after the frames decoded so far (nothing of a draw is decoded
+            # by the take's decoder before it has passed)
+            return self.start_score(latents, decoder.state_dict() if decoder.steps else None)
+
         # a take continues with the window it was started with (a state from before window_hop: the
         # hard crop), so that Extend equals the take in one call whatever the config says now
         hop = int(state.meta.get("window_hop", 1)) if state is not None else sc.window_hop
@@ -296,7 +311,7 @@ class InterCMDMPipeline:
                              mask=mask, delta=delta, reactor=reactor, state=state, observed=obs_latents,
                              observed_person=observed_person, model_id=self.model_id, denoiser_factory=engine,
                              on_block=block_cb, on_step=on_progress, should_cancel=should_cancel,
-                             start_candidates=start_candidates, score_start=self.start_score,
+                             start_candidates=start_candidates, score_start=score,
                              start_blocks=sc.start_blocks)
             except GenerationCancelled:
                 flush()                            # the blocks done so far are all delivered

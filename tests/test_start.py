@@ -1,5 +1,6 @@
-"""Start selection (sampling/start.py): a new take's first block drawn from a few noises, the first
-clean one kept; exact against the sampler, wired through the pipeline, the CLI and the worker."""
+"""Draw selection (sampling/start.py): each segment drawn from a few noises, the first clean draw kept;
+exact against the sampler, wired through the pipeline (every segment, Extend included), the CLI and the
+worker."""
 import json
 
 import numpy as np
@@ -11,7 +12,7 @@ from intercmdm_core.config import InterCMDMConfig, SamplerConfig
 from intercmdm_core.motion.bodies import joint_in_torso
 from intercmdm_core.sampling.rollout import RolloutState, text_condition
 from intercmdm_core.sampling.sampler import Denoiser, SegmentSpec, block_noise, sample_segment, uncond_text
-from intercmdm_core.sampling.start import choose_start
+from intercmdm_core.sampling.start import choose_draw
 from intercmdm_core.timeline import parse_timeline
 
 SEGS = [{"text": "walk, shake hands", "seconds": 0.8}, {"text": "wave", "seconds": 0.4}]
@@ -26,12 +27,13 @@ class Scores:
     """A score function that answers from a list, one value per call (then `rest`), and counts the calls."""
 
     def __init__(self, values, rest=None):
-        self.values, self.rest, self.calls, self.seen = list(values), rest, 0, []
+        self.values, self.rest, self.calls, self.seen, self.states = list(values), rest, 0, [], []
 
-    def __call__(self, latents):
+    def __call__(self, latents, decoder_state=None):
         assert latents.shape[0] == 2 and latents.shape[1] % 3 == 0    # whole blocks of both people
         self.calls += 1
         self.seen.append(latents.clone())
+        self.states.append(decoder_state)
         if self.calls > len(self.values) and self.rest is not None:
             return self.rest
         return self.values[self.calls - 1]
@@ -62,7 +64,7 @@ def test_choose_start_keeps_the_first_clean_variant(pipe):
 
     def full(v):
         return sample_segment(Denoiser(pipe.dit, cond, uncond_text(*cond), 2.0), torch.zeros(2, 0, kw["latent_dim"]),
-                              spec, start_variant=v, **kw)
+                              spec, variant=v, **kw)
 
     want = {v: full(v) for v in range(4)}
     # per candidate, the scores of its first 1 or 2 blocks
@@ -80,10 +82,10 @@ def test_choose_start_keeps_the_first_clean_variant(pipe):
             got = []
             delivered.append(got)
             return sample_segment(Denoiser(pipe.dit, cond, uncond_text(*cond), 2.0),
-                                  torch.zeros(2, 0, kw["latent_dim"]), spec, start_variant=v, probe=probe,
+                                  torch.zeros(2, 0, kw["latent_dim"]), spec, variant=v, probe=probe,
                                   on_block=lambda b, z: got.append(b), on_step=lambda i, _n: step(i), **kw)
 
-        variant, scores, looked, z = choose_start(run, spec, s, 4, blocks=2, steps=3, stagger=1,
+        variant, scores, looked, z = choose_draw(run, spec, s, 4, blocks=2, steps=3, stagger=1,
                                                   on_step=counts.append)
         assert variant == best and s.calls == len(values)
         assert scores == [c[-1] for c in per_candidate] and looked == [len(c) for c in per_candidate]
@@ -98,11 +100,9 @@ def test_choose_start_keeps_the_first_clean_variant(pipe):
         per = (2 - 1) * 1 + 3                                   # iterations until 2 blocks are clean
         assert counts == sorted(counts) and counts[-1] == 4 * per + (4 - 1) * 1 + 3
     with pytest.raises(ValueError, match="start_candidates"):
-        choose_start(run, spec, Scores([0.0]), 0, blocks=2, steps=3, stagger=1)
-    with pytest.raises(ValueError, match="first block"):
-        choose_start(run, SegmentSpec(2, 1), Scores([0.0]), 2, blocks=2, steps=3, stagger=1)
+        choose_draw(run, spec, Scores([0.0]), 0, blocks=2, steps=3, stagger=1)
     with pytest.raises(ValueError, match="start_blocks"):
-        choose_start(run, spec, Scores([0.0]), 2, blocks=0, steps=3, stagger=1)
+        choose_draw(run, spec, Scores([0.0]), 2, blocks=0, steps=3, stagger=1)
 
 
 @pytest.mark.parametrize("cached", [False, True], ids=["uncached", "engine"])
@@ -125,15 +125,22 @@ def test_the_chosen_first_block_is_the_takes_own(pipe, monkeypatch, cached):
     alone = sample_segment(Denoiser(pipe.dit, cond, uncond_text(*cond), pipe.config.sampler.cfg_scale),
                            torch.zeros(2, 0, pipe.dit.cfg.latent_dim), SegmentSpec(0, 2), block_size=3,
                            latent_dim=pipe.dit.cfg.latent_dim, steps=3, stagger=pipe.config.sampler.stagger,
-                           window_blocks=6, seed=3, start_variant=1)
+                           window_blocks=6, seed=3, variant=1)
     assert torch.allclose(moved.state.latents[:, :6], alone, atol=1e-5)
-    # Extend never selects (the first block is made) and continues the chosen take exactly
+    # Extend selects its segments too, scored after the take's frames, and continues the chosen take
+    # exactly as the take in one call
     monkeypatch.setattr(pipe, "start_score", Scores([5.0], rest=0.0))           # met in the first block
     first = gen(pipe, SEGS[:1], start_candidates=4, cached=cached)
     assert first.state.meta["start"] == {"variant": 1, "scores": [5.0, 0.0], "blocks": [1, 2]}
-    monkeypatch.setattr(pipe, "start_score", Scores([]))              # called on Extend: an IndexError
+    s = Scores([], rest=0.0)
+    monkeypatch.setattr(pipe, "start_score", s)
     rest = pipe.generate(parse_timeline({"segments": SEGS[1:]}), steps=3, cleanup=False, cached=cached,
-                         state=RolloutState.from_bytes(first.state.to_bytes()))
+                         state=RolloutState.from_bytes(first.state.to_bytes()), start_candidates=4)
+    assert s.calls == 1 and s.states[0] is not None and int(s.states[0]["steps"]) == 6
+    assert rest.state.meta["draws"][-1] == {"segment": 1, "variant": 0, "scores": [0.0], "blocks": [1]}
+    assert rest.state.meta["start"] == first.state.meta["start"]
+    assert moved.state.meta["draws"] == [{"segment": 0, "variant": 1, "scores": [5.0, 0.0], "blocks": [2, 2]},
+                                         {"segment": 1, "variant": 0, "scores": [0.0], "blocks": [1]}]
     assert np.allclose(np.concatenate([first.joints, rest.joints], 1), moved.joints, atol=1e-5)
 
 
@@ -165,8 +172,9 @@ def test_progress_counts_the_selection(pipe, monkeypatch):
     assert done == sorted(done) and done[-1] == total
     plain = []
     gen(pipe, start_candidates=1, on_progress=lambda d, t: plain.append(t))
-    # 3 candidates x the pyramid of the segment's 2 blocks: (2 - 1) x stagger 1 + 3 steps
-    assert total == plain[0] + 3 * (1 + 3)
+    # per segment, 3 candidates x the pyramid of its scored blocks: (2 - 1) x stagger 1 + 3 steps for
+    # the first (2 blocks), 3 steps for the second (1 block)
+    assert total == plain[0] + 3 * (1 + 3) + 3 * 3
 
 
 def test_cancel_during_the_selection_delivers_nothing(pipe, monkeypatch):
@@ -207,7 +215,7 @@ def test_no_selection_in_reaction_mode_and_bad_values(pipe, monkeypatch):
     with pytest.raises(ValueError, match="start_candidates"):
         InterCMDMConfig.from_dict(cfg)
     cfg["sampler"]["start_candidates"] = 4
-    for bad in (0, 7, 1.5):                                 # the tiny window is 6 blocks
+    for bad in (0, 251, 1.5):
         cfg["sampler"]["start_blocks"] = bad
         with pytest.raises(ValueError, match="start_blocks"):
             InterCMDMConfig.from_dict(cfg)
@@ -223,6 +231,45 @@ def test_the_default_score_counts_frames_with_a_body_inside_the_other(pipe, monk
     for joints, want in ((apart, 0.0), (inside, 8.0)):
         monkeypatch.setattr(pipe, "decode_latents", lambda _z, j=joints: (j, None))
         assert pipe.start_score(z) == want == float(joint_in_torso(joints).sum())
+
+
+def test_a_later_segment_that_meets_is_drawn_again(pipe, monkeypatch):
+    """The second segment's first draw meets in its first block: it is drawn again with variant 1 after
+    the same context (its latents are the plain run of that variant), the first segment is untouched,
+    and the score looked at the second segment's blocks only."""
+    plain = gen(pipe, start_candidates=1)
+    s = Scores([0.0, 0.0, 4.0], rest=0.0)              # segment 1: clean over 2 blocks; segment 2: meets
+    monkeypatch.setattr(pipe, "start_score", s)
+    m = gen(pipe, start_candidates=3)
+    assert m.state.meta["draws"] == [{"segment": 0, "variant": 0, "scores": [0.0], "blocks": [2]},
+                                     {"segment": 1, "variant": 1, "scores": [4.0, 0.0], "blocks": [1, 1]}]
+    assert torch.equal(m.state.latents[:, :6], plain.state.latents[:, :6])
+    assert np.array_equal(m.joints[:, :24], plain.joints[:, :24])
+    assert np.abs(m.joints[:, 24:] - plain.joints[:, 24:]).max() > 1e-3
+    assert [z.shape[1] for z in s.seen] == [3, 6, 3, 3] and s.states[:2] == [None, None]
+    assert all(int(st["steps"]) == 6 for st in s.states[2:])      # after the first segment's 6 latents
+    cond = text_condition(pipe.encode_text, parse_timeline({"segments": SEGS[1:]}).segments[0])
+    alone = sample_segment(Denoiser(pipe.dit, cond, uncond_text(*cond), pipe.config.sampler.cfg_scale),
+                           m.state.latents[:, :6], SegmentSpec(2, 1), block_size=3,
+                           latent_dim=pipe.dit.cfg.latent_dim, steps=3, stagger=pipe.config.sampler.stagger,
+                           window_blocks=6, seed=3, variant=1)
+    assert torch.allclose(m.state.latents[:, 6:], alone, atol=1e-5)
+
+
+def test_a_later_segments_score_decodes_after_the_take(pipe, monkeypatch):
+    """With the take's decoder state, the score sees the frames the take's decoder makes of the
+    segment's blocks (the full decode of context + segment, cut to the segment)."""
+    import intercmdm_core.pipeline as pl
+    z = torch.randn(2, 12, pipe.dit.cfg.latent_dim, generator=torch.Generator().manual_seed(1))
+    dec = pipe.vae.streaming_decoder(batch=2, device=pipe.device)
+    dec.push(z[:, :6] * pipe.latent_scale)
+    seen = []
+    monkeypatch.setattr(pl, "joint_in_torso", lambda j: (seen.append(j), np.ones(j.shape[:2]))[1])
+    assert pipe.start_score(z[:, 6:], dec.state_dict()) == 2 * 24
+    full, _ = pipe.decode_latents(z)
+    assert seen[0].shape == (2, 24, 22, 3)
+    assert np.abs(seen[0] - full[:, 24:]).max() < 1e-4
+    assert int(dec.state_dict()["steps"]) == 6                  # the take's decoder is not moved
 
 
 def test_cli_takes_the_option(pipe, tmp_path, capsys):

@@ -316,7 +316,7 @@ class _ForcedScores:
     def __init__(self, values):
         self.values = list(values)
 
-    def __call__(self, _latents):
+    def __call__(self, _latents, _decoder_state=None):
         return self.values.pop(0)
 
 

@@ -50,7 +50,7 @@ def add_generate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-cleanup", action="store_true",
                    help="skip the physical clean-up pass (feet, floor, rigid limbs, no body inside the other)")
     p.add_argument("--start-candidates", type=_positive_int, default=None,
-                   help="draw a new take's first block from up to N noises and keep the first whose bodies "
+                   help="draw each segment from up to N noises and keep the first draw whose bodies "
                    "stand clear of each other (default: the checkpoint's, 8; 1 = off)")
 
 

@@ -685,7 +685,7 @@ def cmd_long_horizon(argv):
     p.add_argument("--window-hop", type=_positive_int, default=None,
                    help="the sampler's window_hop in blocks (default: the checkpoint's; 1 = hard crop)")
     p.add_argument("--start-candidates", type=_positive_int, default=None,
-                   help="draw a take's first block from up to N noises, keep the first whose bodies stand "
+                   help="draw each segment from up to N noises, keep the first draw whose bodies stand "
                    "clear (default: the checkpoint's, 8; 1 = off)")
     _common(p)
     a = p.parse_args(argv)
@@ -864,8 +864,8 @@ def cmd_physics(argv):
     p.add_argument("--window-hop", type=_positive_int, default=None,
                    help="--generate: the sampler's window_hop in blocks (default: the checkpoint's)")
     p.add_argument("--start-candidates", type=_positive_int, default=None,
-                   help="--generate: draw a take's first block from up to N noises, keep the first whose bodies stand "
-                   "clear (default: the checkpoint's, 8; 1 = off)")
+                   help="--generate: draw each segment from up to N noises, keep the first draw whose "
+                   "bodies stand clear (default: the checkpoint's, 8; 1 = off)")
     _common(p)
     a = p.parse_args(argv)
     if not a.generate and (a.timeline or a.save_dir or a.no_cleanup):
@@ -936,7 +936,7 @@ def cmd_captions(argv):
     p.add_argument("--only", default=None, help="comma-separated suite names (default: all)")
     p.add_argument("--save-dir", default=None, help="also write every take's .npz here")
     p.add_argument("--start-candidates", type=_positive_int, default=None,
-                   help="draw a take's first block from up to N noises, keep the first whose bodies stand "
+                   help="draw each segment from up to N noises, keep the first draw whose bodies stand "
                    "clear (default: the checkpoint's, 8; 1 = off)")
     _common(p)
     a = p.parse_args(argv)

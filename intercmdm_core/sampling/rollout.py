@@ -27,7 +27,7 @@ from safetensors.torch import save as st_save
 
 from ..checkpoint import read_header
 from .sampler import Denoiser, SegmentSpec, sample_segment, uncond_text
-from .start import choose_start, selection_iterations
+from .start import choose_draw, selection_iterations
 from ..timeline import Segment, Timeline, caption_label
 
 STATE_VERSION = 1
@@ -148,12 +148,15 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
     total) counts iterations over the whole call. window_hop: the view's bottom moves in hops of this
     many blocks (`sampler.view_bottom`; 1 = the hard crop). The state is updated segment by segment, so after a
     cancel it holds every completed segment.
-    start_candidates > 1 with score_start(latents [2, B, d_z]) -> float: a new take (no state, no
-    observed motion) draws its first block from up to that many noises and keeps the first whose first
-    `start_blocks` blocks score clean (`start.choose_start`: each candidate is the first segment, run
+    start_candidates > 1 with score_start(latents [2, k*B, d_z]) -> float (the segment's clean blocks
+    so far, scored after everything already in the take): every segment (of a new take or an Extend;
+    not in reaction mode) is drawn from up to that many noise variants, and the first whose first
+    `start_blocks` blocks score clean is kept (`start.choose_draw`: each candidate is the segment, run
     while those blocks become clean and abandoned at the first that scores above 0; the one kept runs
-    on, nothing is drawn twice); the variant, the scores and the blocks each covered go to
-    `state.meta["start"]`, and the progress count includes the selection's iterations.
+    on, nothing is drawn twice). Per segment, the variant, the scores and the blocks each candidate
+    covered go to `state.meta["draws"]` (a list, one entry per segment that was selected, with its
+    index in `state.segments`); a new take's first segment's also to `state.meta["start"]`. The
+    progress count includes the selection's iterations.
     """
     bs = model.cfg.block_size
     d = model.cfg.latent_dim
@@ -175,10 +178,10 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
     resolved = [seg.resolved(mask, delta, reactor) for seg in timeline.segments]
     counts = [s.num_blocks(bs * 4) for s in resolved]
     iters = [(c - 1) * stagger + steps for c in counts]
-    select = (fresh and obs is None and score_start is not None and start_candidates != 1
-              and len(resolved) > 0)
-    pre = selection_iterations(start_candidates, counts[0], start_blocks, steps, stagger) if select else 0
-    total, done_before = sum(iters) + pre, pre
+    select = obs is None and score_start is not None and start_candidates != 1
+    pres = [selection_iterations(start_candidates, c, start_blocks, steps, stagger) if select else 0
+            for c in counts]
+    total, done_before = sum(iters) + sum(pres), 0
     make = denoiser_factory or (lambda cond, unc, w: Denoiser(model, cond, unc, w))
     memo: dict = {}
     for seg in resolved:                   # refuse a caption-less segment before generating anything
@@ -189,11 +192,11 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
         cond = (cond[0].to(dev), cond[1].to(dev))
         return cond, (uncond_text(*cond) if cfg_scale != 1.0 else None)
 
-    for n_seg, (seg, count, it) in enumerate(zip(resolved, counts, iters)):
+    for n_seg, (seg, count, it, pre) in enumerate(zip(resolved, counts, iters, pres)):
         cond, unc = condition(seg)
         spec = SegmentSpec(state.next_block, count, seg.mask, seg.delta, seg.reactor, seg.one_way)
 
-        def run(v=0, probe=None, step=None, cond=cond, unc=unc, spec=spec, base=done_before):
+        def run(v=0, probe=None, step=None, cond=cond, unc=unc, spec=spec, base=done_before + pre):
             def step_cb(i, _n):
                 if step is not None:                       # the selection counts its candidates
                     step(i)
@@ -203,21 +206,24 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
                                   steps=steps, stagger=stagger, window_blocks=window_blocks, seed=state.seed,
                                   shift=shift, observed=obs, observed_person=state.observed_person or 1,
                                   on_block=on_block, on_step=step_cb, should_cancel=should_cancel,
-                                  window_hop=window_hop, start_variant=v, probe=probe)
+                                  window_hop=window_hop, variant=v, probe=probe)
 
-        if select and n_seg == 0:
-            # the first segment, run per candidate until its first blocks are scored (start.py)
-            variant, scores, looked, new = choose_start(
+        if select:
+            # run per candidate until the segment's first blocks are scored (start.py)
+            variant, scores, looked, new = choose_draw(
                 run, spec, score_start,
                 start_candidates, blocks=start_blocks, steps=steps, stagger=stagger,
-                on_step=(lambda i: on_step(i, total)) if on_step is not None else None)
-            state.meta["start"] = {"variant": variant, "scores": scores, "blocks": looked}
+                on_step=(lambda i, b=done_before: on_step(b + i, total)) if on_step is not None else None)
+            entry = {"variant": variant, "scores": scores, "blocks": looked}
+            state.meta.setdefault("draws", []).append({"segment": len(state.segments), **entry})
+            if fresh and n_seg == 0:
+                state.meta["start"] = entry
         else:
-            new = run()          # the noise variant is block 0's alone, drawn only in a take's first segment
+            new = run()
         state.latents = torch.cat([state.latents, new], dim=1)
         state.segments.append(_segment_dict(seg))
         state.boundaries.append(state.next_block)
-        done_before += it
+        done_before += pre + it
     return state
 
 

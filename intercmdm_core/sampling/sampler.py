@@ -46,7 +46,7 @@ class GenerationCancelled(RuntimeError):
 
 
 class StartRejected(Exception):
-    """Raised by a `sample_segment` probe to abandon the run (the start selection, `start.py`)."""
+    """Raised by a `sample_segment` probe to abandon the run (the draw selection, `start.py`)."""
 
 
 @dataclass
@@ -70,7 +70,7 @@ def flow_schedule(steps: int, shift: float = 1.0) -> torch.Tensor:
 
 def block_noise(seed: int, block: int, shape, device=None, variant: int = 0) -> torch.Tensor:
     """The initial noise of absolute block `block`: [2, B, d_z], independent of the run's split.
-    variant > 0: another draw for the same block (the start candidates of `start.choose_start`);
+    variant > 0: another draw for the same block (the candidate draws of a segment, `start.choose_draw`);
     variant 0 is the block's own noise."""
     key = (int(seed) * 1_000_003 + int(block) * 7_919) % (2 ** 63 - 1)
     if variant:
@@ -131,7 +131,7 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
                    shift: float = 1.0, observed: torch.Tensor | None = None, observed_person: int = 1,
                    on_block: Callable | None = None, on_step: Callable | None = None,
                    should_cancel: Callable | None = None, window_hop: int = 1,
-                   start_variant: int = 0, probe: tuple[int, Callable] | None = None) -> torch.Tensor:
+                   variant: int = 0, probe: tuple[int, Callable] | None = None) -> torch.Tensor:
     """Generate `spec.num_blocks` blocks after `context`.
 
     context: clean latents [2, start_block*B, d_z] of every earlier block (only the last
@@ -139,9 +139,9 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
     whole take (reaction mode), or None. Returns the new blocks' clean latents [2, n*B, d_z].
     on_block(abs_block, latents [2, B, d_z]) fires as each block becomes clean; on_step(done, total)
     after every iteration. window_hop: the view's bottom moves in hops of this many blocks
-    (1 <= window_hop <= window_blocks; 1 = the hard crop; see `view_bottom`). start_variant: the
-    noise variant of the take's first block (absolute block 0; `block_noise`), the one the start
-    selection chose (`start.choose_start`); every other block keeps its own noise.
+    (1 <= window_hop <= window_blocks; 1 = the hard crop; see `view_bottom`). variant: the noise
+    variant of every block of the segment (`block_noise`; 0 = the blocks' own noise), the draw the
+    selection chose (`start.choose_draw`).
     probe = (m, check): as each of the segment's first m blocks (min(m, n)) becomes clean, check(the
     clean latents so far [2, k*B, d_z], k = 1 .. m) runs before anything else. It raises
     `StartRejected` (or anything else) to abandon the run, returns True to pass it at once, or returns
@@ -172,8 +172,7 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
     prepare = getattr(denoiser, "prepare_levels", None)      # the engine's per-level tables, at once
     if prepare is not None:
         prepare(ts.float())
-    x = [block_noise(seed, s0 + j, (2, bs, latent_dim), dev, variant=start_variant if s0 + j == 0 else 0)
-         for j in range(n)]
+    x = [block_noise(seed, s0 + j, (2, bs, latent_dim), dev, variant=variant) for j in range(n)]
     if reaction:
         for j in range(n):
             x[j][obs_p] = observed[(s0 + j) * bs:(s0 + j + 1) * bs]
