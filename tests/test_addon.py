@@ -280,7 +280,7 @@ def test_panels_draw_with_and_without_python(scene, ext, tmp_path):
     for variant, shown in ((0, False), (2, True)):
         take.start_variant = variant
         labels = " ".join(t[1] for t in draw_all() if t[0] == "label")
-        assert ("Start: draw 3 of its first block" in labels) == shown, labels
+        assert ("Start: draw 3 of its first segment" in labels) == shown, labels
     take.valid = False
     prefs = ext.addon.deps.preferences()
     prefs.interpreter, prefs.python_path = "CUSTOM", str(tmp_path / "no_such_python")

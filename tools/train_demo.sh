@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Reproduces the bundled demo checkpoint v4 (intercmdm_core/checkpoints/demo) from the CMU data in
+# Reproduces the bundled demo checkpoint v5 (intercmdm_core/checkpoints/demo) from the CMU data in
 # ../shared/data/cmu (pairs, salsa, single, single_more, single_mp). See the model card.
 #
-# v4 fine-tunes demo v3 (the checkpoint of commit 60af26b, made by that commit's tools/train_demo.sh
+# v5 is v4 with its DiT trained 600 steps more on data whose symmetric pairs carry a caption per person
+# (train.symmetric_own_captions; stage 3 below). v4 fine-tunes demo v3 (the checkpoint of commit 60af26b, made by that commit's tools/train_demo.sh
 # from v2, and so on back to v1), taken from the git history, so a clone with history reproduces it.
 # 1. the VAE's decoder alone (the encoder, and so every latent, stays v3's = v2's), now with rigid bones
 #    (vae.rigid_latents = 1: every joint is placed along its decoded direction at the bone lengths
@@ -19,6 +20,7 @@ VAE_STEPS=${VAE_STEPS:-600}
 RIGID=${RIGID:-1}
 DIT_STEPS=${DIT_STEPS:-600}
 DIT_LR=${DIT_LR:-0.00005}
+V5_STEPS=${V5_STEPS:-600}
 INTRUSION=${INTRUSION:-0.005}
 INTRUSION_MAX_LEVEL=${INTRUSION_MAX_LEVEL:-0.3}
 DISTANCE=${DISTANCE:-0}
@@ -64,6 +66,20 @@ if [ "$DIT_STEPS" -gt 0 ]; then
     FINAL=$RUNS/v4_dit/final
 else
     FINAL=$RUNS/v4_base
+fi
+# 3. v5: the DiT from v4's weights, v4's flags, on v4's VAE and latents, with the per-person captions of
+#    the symmetric CMU pairs (handshake, synchronized walks, squats: data.cmu.PAIR_CAPTIONS) in the data
+#    (V5_STEPS=0 ships v4)
+if [ "$V5_STEPS" -gt 0 ]; then
+    if [ ! -f "$RUNS/v5_dit/final/model.safetensors" ]; then
+    $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $FINAL --init $FINAL --out $RUNS/v5_dit \
+        --preset demo --steps $V5_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
+        --independent-pairs 96 --independent-fraction 0.2 --mirror --yaws 4 \
+        --set vae.rigid_latents=$RIGID --set train.intrusion_weight=$INTRUSION --set train.intrusion_max_level=$INTRUSION_MAX_LEVEL --set train.distance_weight=$DISTANCE \
+        --set train.batch_size=16 --set train.seq_frames=144 --set train.lr=$DIT_LR \
+        --set "train.lr_milestones=[0.5,0.8]" --set train.symmetric_own_captions=true
+    fi
+    FINAL=$RUNS/v5_dit/final
 fi
 rm -rf intercmdm_core/checkpoints/demo.new
 mkdir -p intercmdm_core/checkpoints/demo.new
