@@ -151,6 +151,9 @@ class TrainConfig:
     # also the per-person captions of the CMU pairs whose two people do the same thing (the same
     # phrasings for both: handshake, synchronized walks, squats); off = the data demo v4 was trained on
     symmetric_own_captions: bool = False
+    # DiT: this many pairs of two straight single walks set side by side, captioned as the synchronized
+    # walk (data.cmu.side_walk_pairs; the real data has 2 s of it); 0: none
+    side_walk_pairs: int = 0
     # DiT: weight of the torso-intrusion term (train.torso_intrusion; docs/DESIGN.md, "Training"): the
     # clean latents the DiT's prediction implies are decoded, and a joint may come no closer to the
     # other's torso joints than it does in the decoded truth (nor than 0.10 m). 0: the paper's loss.

@@ -107,14 +107,15 @@ def _bone_scales(rng: np.random.Generator, spread: float) -> dict:
 
 def load_examples(specs: list[str], *, holdout: set[str] = frozenset(), independent_pairs: int = 0,
                   seed: int = 0, seq_frames: int = 300, smplx_model: str | None = None,
-                  bone_aug: float = 0.0, symmetric_own_captions: bool = False):
+                  bone_aug: float = 0.0, symmetric_own_captions: bool = False, side_walk_pairs: int = 0):
     """Parse `--data` specs into (pairs, singles) lists of Example. Held-out names are dropped.
 
     CMU: the real pairs and the salsa trials (one Example per phrasing of the caption, with the
     per-person captions), the single clips of every single folder, and `independent_pairs` pairs of
     two unrelated single clips. The pairs' per-person captions that are the same for both people (the
     symmetric pairs) are used only with `symmetric_own_captions` (`train.symmetric_own_captions`).
-    `bone_aug` > 0 adds, for every CMU person, one copy loaded with its legs, arms and torso scaled by
+    `side_walk_pairs` > 0 adds that many pairs composed of two straight single walks side by side
+    (`data.cmu.side_walk_pairs`, `train.side_walk_pairs`). `bone_aug` > 0 adds, for every CMU person, one copy loaded with its legs, arms and torso scaled by
     factors drawn within 1 +- bone_aug (`bvh.scaled_skeleton`), as extra single-person sequences (for
     the VAE)."""
     pairs, singles = [], []
@@ -124,7 +125,7 @@ def load_examples(specs: list[str], *, holdout: set[str] = frozenset(), independ
         kind, path = spec.split(":", 1)
         if kind == "cmu":
             from .data.cmu import independent_pairs as make_indep
-            from .data.cmu import load_cmu_pairs, load_cmu_salsa, load_cmu_singles
+            from .data.cmu import load_cmu_pairs, load_cmu_salsa, load_cmu_singles, side_walk_pairs as make_walks
             for r in load_cmu_pairs(path) + load_cmu_salsa(path):
                 if r["name"] not in holdout:
                     pairs += _record_examples(r, symmetric_own=symmetric_own_captions)
@@ -141,6 +142,9 @@ def load_examples(specs: list[str], *, holdout: set[str] = frozenset(), independ
                     if r["name"] not in holdout:
                         singles.append(Example(r["features"], r["caption"], None, r["name"] + ":bones",
                                                group="bones"))
+            if side_walk_pairs:
+                for r in make_walks(single_recs, seed + 11, side_walk_pairs, max_frames=seq_frames + 1):
+                    pairs += _record_examples(r)
             if independent_pairs and len(single_recs) >= 2:
                 for r in make_indep(single_recs, seed, independent_pairs, max_frames=seq_frames + 1):
                     pairs += _record_examples(r, "independent")
@@ -820,7 +824,8 @@ def cmd_train_dit(argv):
     holdout = {h for h in a.holdout.split(",") if h}
     pairs, _ = load_examples(a.data, holdout=holdout, independent_pairs=a.independent_pairs, seed=a.seed,
                              seq_frames=cfg.train.seq_frames, smplx_model=a.smplx_model,
-                             symmetric_own_captions=cfg.train.symmetric_own_captions)
+                             symmetric_own_captions=cfg.train.symmetric_own_captions,
+                             side_walk_pairs=cfg.train.side_walk_pairs)
     if not pairs:
         raise ValueError("--data: no two-person training examples found")
     steps = a.steps or _steps_from_epochs(len(pairs), cfg.train.batch_size, cfg.train.epochs)

@@ -9,6 +9,8 @@
   3dsMax-friendly and MotionBuilder-friendly BVH, 120 fps), loaded like ``single/``.
 - ``independent_pairs``: two unrelated single clips side by side. They are honest training pairs for
   the *independent* mask only, and carry ``mask="independent"`` so the sampler uses them only there.
+- ``side_walk_pairs``: two straight single walks of about the same speed, set side by side and walking
+  the same way, captioned as the CMU synchronized walk (``train.side_walk_pairs``; off by default).
 
 Every file is read with its skeleton auto-detected among the bone-map presets, the converter's
 T-pose frame dropped where the preset says so (or where it is detected), and resampled to 30 fps.
@@ -26,7 +28,7 @@ Records are dicts::
     joints    float32    [2, T, 22, 3] (pairs) or [T, 22, 3] (singles); metres, y-up, 30 fps, canonical
     features  float32    [2, T-1, 262] or [T-1, 262] (``features.encode``)
     mask      None | "independent"   None: usable under every mask
-    kind      "pair" | "single" | "independent"
+    kind      "pair" | "single" | "independent" | "composed"
     files     list of BVH file names; fps (30) and frames (T)
 
 A broken or unreadable file is reported (``warnings.warn``, and in ``data_check``) and skipped; it is
@@ -417,6 +419,86 @@ def independent_pairs(singles: list, rng, n: int, *, offset: float = 1.5, random
             "features": _f32(encode(joints)),
             "mask": "independent",
             "kind": "independent",
+            "files": list(sa.get("files", [])) + list(sb.get("files", [])),
+            "fps": FPS,
+            "frames": T,
+        })
+    return out
+
+
+def _walk_stats(joints: np.ndarray) -> tuple[float, float]:
+    """(speed m/s, straightness = net / path) of the pelvis's ground path of joints [T, 22, 3]."""
+    p = np.asarray(joints[:, 0, [0, 2]], dtype=np.float64)
+    path = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    net = float(np.linalg.norm(p[-1] - p[0]))
+    return path / max(len(p) - 1, 1) * FPS, (net / path if path > 1e-9 else 0.0)
+
+
+def side_walk_pairs(singles: list, rng, n: int, *, gap: tuple = (0.7, 0.9), max_frames: int | None = None,
+                    min_frames: int = 60, min_straightness: float = 0.95, max_speed_ratio: float = 1.15) -> list:
+    """``n`` pairs of two people walking side by side, composed from two different straight single
+    walks (a caption with "walk", pelvis path straightness >= ``min_straightness``, at least
+    ``min_frames``; speeds within ``max_speed_ratio`` of each other, so the two stay abreast).
+
+    The real data has 2 s of two people walking side by side (one CMU pair outside the hold-out); the
+    single walks are many and straight. Each person is a crop of common length, turned about +y so that
+    its walk (net pelvis displacement) goes along +Z from XZ = 0, floor 0; person 2 is moved ``gap``
+    metres (uniform in the range) to a random side along X. Caption and per-person captions: one
+    phrasing each of the CMU "synchronized walk" (``PAIR_CAPTIONS``), in turn, so that ``n`` pairs make
+    ``n`` training examples. ``group="pairs"`` (they weigh within the real
+    pairs' share), ``mask=None`` (every mask), ``kind="composed"``. Returns [] when fewer than two
+    clips qualify."""
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    walks = []
+    for s in singles:
+        j = np.asarray(s["joints"], dtype=np.float64)
+        if "walk" not in s["caption"].lower() or len(j) < min_frames:
+            continue
+        speed, straight = _walk_stats(j)
+        if straight >= min_straightness and speed > 0.3:
+            walks.append((s, speed))
+    if len(walks) < 2:
+        return []
+    shared, own1, own2 = PAIR_CAPTIONS["synchronized walk"]
+    out = []
+    while len(out) < n:
+        a = int(rng.integers(0, len(walks)))
+        mates = [b for b in range(len(walks)) if b != a
+                 and max(walks[a][1], walks[b][1]) / min(walks[a][1], walks[b][1]) <= max_speed_ratio]
+        if not mates:
+            continue
+        b = mates[int(rng.integers(0, len(mates)))]
+        sa, sb = walks[a][0], walks[b][0]
+        T = min(len(sa["joints"]), len(sb["joints"]))
+        if max_frames is not None:
+            T = min(T, int(max_frames))
+        crops = []
+        for s in (sa, sb):
+            start = int(rng.integers(0, len(s["joints"]) - T + 1))
+            j = np.asarray(s["joints"][start:start + T], dtype=np.float64)
+            j = j - np.array([j[0, 0, 0], 0.0, j[0, 0, 2]])
+            j[..., 1] -= j[..., 1].min()
+            d = j[-1, 0, [0, 2]]
+            yaw = float(np.arctan2(d[0], d[1]))           # heading of the walk, from +Z towards +X
+            crops.append(j @ rot_y(-yaw).T)
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        j2 = crops[1] + np.array([side * float(rng.uniform(*gap)), 0.0, 0.0])
+        joints = np.stack([crops[0], j2])
+        i = len(out)
+        out.append({
+            "name": f"walk2:{sa['name']}+{sb['name']}",
+            "caption": shared[i % len(shared)],
+            "captions": [shared[i % len(shared)]],
+            "captions1": [own1[i % len(own1)]],
+            "captions2": [own2[i % len(own2)]],
+            "leader": None,
+            "group": "pairs",
+            "joints": _f32(joints),
+            "features": _f32(encode(joints)),
+            "mask": None,
+            "kind": "composed",
             "files": list(sa.get("files", [])) + list(sb.get("files", [])),
             "fps": FPS,
             "frames": T,
