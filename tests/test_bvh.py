@@ -338,6 +338,48 @@ def test_independent_pairs(tmp_path):
         cmu.independent_pairs(singles[:1], rng, 1)
 
 
+def _walker(heading, speed, frames, caption, name):
+    """A column of 22 joints walking straight at `speed` m/s along `heading` (radians from +Z to +X)."""
+    body = np.zeros((22, 3))
+    body[:, 1] = np.linspace(0.05, 1.7, 22)
+    body[:, 0] = np.linspace(-0.1, 0.1, 22)
+    d = np.array([np.sin(heading), 0.0, np.cos(heading)])
+    t = np.arange(frames)[:, None, None] / 30.0
+    return {"joints": body[None] + t * speed * d + np.array([2.0, 0.3, -1.0]), "caption": caption,
+            "name": name, "files": [name + ".bvh"]}
+
+
+def test_side_walk_pairs():
+    """Two straight walks of about the same speed, each turned to walk along +Z from the origin, the
+    second set 0.7-0.9 m to a side; clips that are not straight walks, or too slow or fast for any
+    mate, are not used; captions are the synchronized walk's phrasings in turn."""
+    circle = _walker(0.0, 1.0, 90, "walk", "circle")
+    ang = np.linspace(0, 2 * np.pi, 90)
+    circle["joints"] = circle["joints"] * 0 + np.stack([np.sin(ang), 0 * ang, np.cos(ang)], 1)[:, None] \
+        + np.linspace(0, 1.7, 22)[None, :, None] * np.array([0, 1, 0])
+    singles = [_walker(0.7, 1.0, 80, "walk", "a"), _walker(-2.0, 1.1, 95, "slow walk", "b"),
+               _walker(0.3, 2.5, 80, "brisk walk", "fast"), _walker(1.0, 1.0, 80, "jump", "jump"),
+               _walker(0.0, 1.0, 40, "walk", "short"), circle]
+    out = cmu.side_walk_pairs(singles, 0, 8, max_frames=70)
+    shared, own1, own2 = cmu.PAIR_CAPTIONS["synchronized walk"]
+    assert len(out) == 8
+    for i, r in enumerate(out):
+        assert set(r["name"][len("walk2:"):].split("+")) == {"a", "b"}
+        assert r["mask"] is None and r["kind"] == "composed" and r["group"] == "pairs"
+        assert r["joints"].shape == (2, 70, 22, 3) and r["features"].shape == (2, 69, 262)
+        assert r["captions"] == [shared[i % 4]] and r["captions1"] == [own1[i % 2]] == r["captions2"]
+        j = r["joints"].astype(float)
+        np.testing.assert_allclose(j[0, 0, 0, [0, 2]], [0, 0], atol=1e-5)
+        assert 0.7 <= abs(j[1, 0, 0, 0]) <= 0.9 and abs(j[1, 0, 0, 2]) < 1e-5
+        for person in (0, 1):
+            net = j[person, -1, 0] - j[person, 0, 0]
+            assert abs(net[0]) < 1e-4 and net[2] > 2.0                 # straight ahead along +Z
+            assert j[person, ..., 1].min() == pytest.approx(0.0, abs=1e-6)
+    assert cmu.side_walk_pairs(singles[2:], 0, 3) == []              # no two qualifying walks
+    with pytest.raises(ValueError, match="n must"):
+        cmu.side_walk_pairs(singles, 0, -1)
+
+
 # ----------------------------------------------------------------------------- the real CMU data
 
 def _tsv(path):

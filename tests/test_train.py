@@ -377,3 +377,29 @@ def test_symmetric_per_person_captions_only_when_asked():
 def test_symmetric_own_captions_is_off_by_default():
     """The default reproduces the data demo v4 was trained on."""
     assert InterCMDMConfig().train.symmetric_own_captions is False
+
+
+def test_load_examples_adds_side_walk_pairs(monkeypatch):
+    """`side_walk_pairs` (train.side_walk_pairs) adds that many composed walks, one Example each, in
+    the real pairs' group, under every mask, with the synchronized walk's per-person captions."""
+    import intercmdm_core.data.cmu as cmu
+    from intercmdm_core.train import load_examples
+    body = np.zeros((22, 3))
+    body[:, 1] = np.linspace(0.05, 1.7, 22)
+
+    def walk(name, speed):
+        t = np.arange(90)[:, None, None] / 30.0
+        return {"joints": body[None] + t * speed * np.array([0.0, 0.0, 1.0]), "caption": "walk", "name": name,
+                "features": np.zeros((89, 262), np.float32), "files": []}
+
+    monkeypatch.setattr(cmu, "load_cmu_pairs", lambda path: [])
+    monkeypatch.setattr(cmu, "load_cmu_salsa", lambda path: [])
+    monkeypatch.setattr(cmu, "load_cmu_singles", lambda path: [walk("w1", 1.0), walk("w2", 1.05), walk("w3", 1.1)])
+    none, singles = load_examples(["cmu:unused"])
+    assert none == [] and len(singles) == 3
+    pairs, _ = load_examples(["cmu:unused"], side_walk_pairs=5, holdout={"w3"})
+    assert len(pairs) == 5
+    for e in pairs:
+        assert e.name in ("walk2:w1+w2", "walk2:w2+w1") and e.group == "pairs" and e.forced_kind is None
+        assert e.caption in cmu.PAIR_CAPTIONS["synchronized walk"][0]
+        assert e.caption1 == e.caption2 and e.caption1 in cmu.PAIR_CAPTIONS["synchronized walk"][1]

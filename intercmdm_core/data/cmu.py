@@ -446,8 +446,8 @@ def side_walk_pairs(singles: list, rng, n: int, *, gap: tuple = (0.7, 0.9), max_
     metres (uniform in the range) to a random side along X. Caption and per-person captions: one
     phrasing each of the CMU "synchronized walk" (``PAIR_CAPTIONS``), in turn, so that ``n`` pairs make
     ``n`` training examples. ``group="pairs"`` (they weigh within the real
-    pairs' share), ``mask=None`` (every mask), ``kind="composed"``. Returns [] when fewer than two
-    clips qualify."""
+    pairs' share), ``mask=None`` (every mask), ``kind="composed"``. Returns [] when no two clips
+    qualify."""
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
     rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
@@ -462,14 +462,13 @@ def side_walk_pairs(singles: list, rng, n: int, *, gap: tuple = (0.7, 0.9), max_
     if len(walks) < 2:
         return []
     shared, own1, own2 = PAIR_CAPTIONS["synchronized walk"]
+    couples = [(a, b) for a in range(len(walks)) for b in range(len(walks)) if a != b
+               and max(walks[a][1], walks[b][1]) / min(walks[a][1], walks[b][1]) <= max_speed_ratio]
+    if not couples:
+        return []
     out = []
     while len(out) < n:
-        a = int(rng.integers(0, len(walks)))
-        mates = [b for b in range(len(walks)) if b != a
-                 and max(walks[a][1], walks[b][1]) / min(walks[a][1], walks[b][1]) <= max_speed_ratio]
-        if not mates:
-            continue
-        b = mates[int(rng.integers(0, len(mates)))]
+        a, b = couples[int(rng.integers(0, len(couples)))]
         sa, sb = walks[a][0], walks[b][0]
         T = min(len(sa["joints"]), len(sb["joints"]))
         if max_frames is not None:
