@@ -197,6 +197,26 @@ def test_cancel_during_the_selection_delivers_nothing(pipe, monkeypatch):
         assert blocks == []
 
 
+def test_cancel_during_a_later_segments_selection(pipe, monkeypatch):
+    """Cancelled while the second segment's second draw runs (its first was rejected): the first
+    segment's frames have all been delivered, none of the second's (GenerationCancelled)."""
+    from intercmdm_core.pipeline import GenerationCancelled
+    # 3 steps, stagger 1: segment 1 (2 blocks) takes 4 iterations and passes its probe; segment 2's
+    # first draw is rejected at its first block (iterations 5-7); cancelled in its second draw
+    monkeypatch.setattr(pipe, "start_score", Scores([0.0, 0.0, 9.0], rest=0.0))
+    steps, frames = [0], []
+
+    def cancel():
+        steps[0] += 1
+        return steps[0] > 8
+
+    s = pipe.start_score
+    with pytest.raises(GenerationCancelled):
+        gen(pipe, start_candidates=3, should_cancel=cancel, on_block=lambda f0, j: frames.append((f0, j.shape[1])))
+    assert sum(n for _, n in frames) == 24 and frames[0][0] == 0       # segment 1's 2 blocks, no more
+    assert s.calls == 3                                                # segment 2's first draw was scored
+
+
 def test_no_selection_in_reaction_mode_and_bad_values(pipe, monkeypatch):
     s = Scores([])
     monkeypatch.setattr(pipe, "start_score", s)
