@@ -280,7 +280,7 @@ def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1, start_can
             torch.cuda.reset_peak_memory_stats()
         c0 = time.process_time()
         t0[0] = time.perf_counter()
-        # the engine alone by default: the start selection (sampling/start.py) costs what
+        # the engine alone by default: the draw selection (sampling/start.py) costs what
         # `start_selection_cost` measures, depending on the seed
         motion = pipe.generate(timeline, steps=steps, seed=seed, engine=engine, on_block=on_block,
                                start_candidates=start_candidates)
@@ -321,7 +321,7 @@ class _ForcedScores:
 
 
 def start_selection_cost(pipe, timeline, *, steps, engine, plain: dict, rejected=(0, 1, 3)) -> dict:
-    """What the start selection adds to a new take: the take with its first draw clean (a decode per
+    """What the draw selection adds to a new take: the take with its first draw clean (a decode per
     scored block, and the first block held back until the first `start_blocks` blocks are clean), with
     n draws rejected at their last scored block before a clean one (the most a rejected draw costs), and
     with one draw rejected at its first block (the least). The scores are forced. `plain`: the same take
@@ -603,8 +603,8 @@ def bench_preset(name: str, a) -> dict:
         "fp32_wall_vs_flop_cap": round(naive["total_s"] / fp["total_s"] / flop_ratio, 3),
         f"{best_label}_wall": round(naive["total_s"] / main_run["total_s"], 2)}
 
-    # -- the start selection's cost on a new take (not in the figures above) -------------------------
-    _log(f"  {name}: {f} frames, cached {best_label}, with the start selection (forced scores)")
+    # -- the draw selection's cost on a new take (not in the figures above) -------------------------
+    _log(f"  {name}: {f} frames, cached {best_label}, with the draw selection (forced scores)")
     res["start_selection"] = start_selection_cost(pipe, _timeline(f, None), steps=steps, engine=engines[best_label],
                                                   plain=main_run)
 
@@ -758,7 +758,7 @@ def table(report: dict) -> str:
                      f"FLOPs x{c['flop_ratio']} ({c['fp32_wall_vs_flop_cap']} of the cap)")
         if "start_selection" in r:
             ss = r["start_selection"]
-            lines.append(f"start selection at {ss['frames']} frames ({ss['blocks_scored']} blocks scored): first draw "
+            lines.append(f"draw selection at {ss['frames']} frames ({ss['blocks_scored']} blocks scored): first draw "
                          f"clean {ss['rejected_0']['total_s']:.3f} s (first block {ss['rejected_0']['first_block_s']:.3f} s) "
                          f"against {ss['plain_total_s']:.3f} s ({ss['plain_first_block_s']:.3f} s) without; "
                          f"+{ss['per_rejected_draw_s']:.3f} s per draw rejected at its last scored block, "

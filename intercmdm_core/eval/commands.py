@@ -658,7 +658,7 @@ def _set_window_hop(pipe, hop) -> None:
 
 
 def _set_start_candidates(pipe, n) -> None:
-    """--start-candidates: override the checkpoint's sampler.start_candidates (1 = no start selection)."""
+    """--start-candidates: override the checkpoint's sampler.start_candidates (1 = no draw selection)."""
     if n is not None:
         pipe.config.sampler.start_candidates = int(n)
         pipe.config.validate()

@@ -44,7 +44,7 @@ TORSO_NEAR_M = 0.10                  # a joint closer than this to the other's t
 def joint_in_torso(j: np.ndarray, near: float = TORSO_NEAR_M) -> np.ndarray:
     """Per frame, whether any joint of one person is within ``near`` (0.10 m) of a torso joint (0, 3,
     6, 9, 12) of the other, bool ``[T]``, for joints ``[2, T, 22, 3]`` (metres). The statistic of
-    `eval physics` and the score of the sampler's start selection (`pipeline.start_score`)."""
+    `eval physics` and the score of the sampler's draw selection (`pipeline.start_score`)."""
     out = np.zeros(j.shape[1], dtype=bool)
     for p in (0, 1):
         d = np.linalg.norm(j[p][:, :, None, :] - j[1 - p][:, None, list(TORSO_JOINTS), :], axis=-1)
