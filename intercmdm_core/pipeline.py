@@ -178,10 +178,15 @@ class InterCMDMPipeline:
         else:
             dec = self.vae.streaming_decoder(batch=2, device=self.device)
             dec.load_state_dict(decoder_state)
-            f = self.vae.normalizer.denormalize(dec.push(latents.to(self.device) * self.latent_scale))
-            joints, _ = feat.decode(f.double().cpu().numpy())
-            joints = joints[:, :-1]
+            _, joints, _ = self._push_decode(dec, latents.to(self.device))
         return float(joint_in_torso(joints).sum())
+
+    def _push_decode(self, decoder, latents: torch.Tensor):
+        """DiT-space latents [2, n, d_z] through a streaming decoder -> (features [2, 4n, D] float64
+        numpy, joints [2, 4n, 22, 3], rotations) in the canonical frame."""
+        fn = self.vae.normalizer.denormalize(decoder.push(latents * self.latent_scale)).double().cpu().numpy()
+        joints, rots = feat.decode(fn)
+        return fn, joints[:, :-1], rots[:, :-1]
 
     # -- the main job -----------------------------------------------------------------------------
     @torch.no_grad()
@@ -261,10 +266,7 @@ class InterCMDMPipeline:
                                      transform)
 
         def block_cb(b, latents):
-            f = self.vae.normalizer.denormalize(decoder.push(latents * self.latent_scale))
-            fn = f.double().cpu().numpy()
-            joints, rots = feat.decode(fn)
-            joints, rots = joints[:, :-1], rots[:, :-1]
+            fn, joints, rots = self._push_decode(decoder, latents)
             if transform is not None:
                 joints = np.stack([transform.invert(joints[p], 0) for p in range(2)])
                 rots = rots.copy()

@@ -115,9 +115,9 @@ def load_examples(specs: list[str], *, holdout: set[str] = frozenset(), independ
     two unrelated single clips. The pairs' per-person captions that are the same for both people (the
     symmetric pairs) are used only with `symmetric_own_captions` (`train.symmetric_own_captions`).
     `side_walk_pairs` > 0 adds that many pairs composed of two straight single walks side by side
-    (`data.cmu.side_walk_pairs`, `train.side_walk_pairs`). `bone_aug` > 0 adds, for every CMU person, one copy loaded with its legs, arms and torso scaled by
-    factors drawn within 1 +- bone_aug (`bvh.scaled_skeleton`), as extra single-person sequences (for
-    the VAE)."""
+    (`data.cmu.side_walk_pairs`, `train.side_walk_pairs`). `bone_aug` > 0 adds, for every CMU person,
+    one copy loaded with its legs, arms and torso scaled by factors drawn within 1 +- bone_aug
+    (`bvh.scaled_skeleton`), as extra single-person sequences (for the VAE)."""
     pairs, singles = [], []
     for spec in specs:
         if ":" not in spec:

@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..eval.captions import person_stats
 from ..motion.features import canonicalize_pair, canonicalize_single, encode
 from ..motion.rotations import rot_y
 from .bvh import FPS, load_bvh_joints
@@ -395,14 +396,8 @@ def independent_pairs(singles: list, rng, n: int, *, offset: float = 1.5, random
     for _ in range(n):
         a, b = rng.choice(len(singles), size=2, replace=False)
         sa, sb = singles[int(a)], singles[int(b)]
-        T = min(len(sa["joints"]), len(sb["joints"]))
-        if max_frames is not None:
-            T = min(T, int(max_frames))
-        crops = []
-        for s in (sa, sb):
-            start = int(rng.integers(0, len(s["joints"]) - T + 1))
-            jc, _ = canonicalize_single(np.asarray(s["joints"][start:start + T], dtype=np.float64))
-            crops.append(jc)
+        crops = [canonicalize_single(c)[0] for c in _common_crops(sa, sb, rng, max_frames)]
+        T = len(crops[0])
         yaw = float(rng.uniform(-np.pi, np.pi)) if random_yaw else 0.0
         side = 1.0 if rng.random() < 0.5 else -1.0
         j2 = crops[1] @ rot_y(yaw).T + np.array([side * offset, 0.0, 0.0])
@@ -426,12 +421,17 @@ def independent_pairs(singles: list, rng, n: int, *, offset: float = 1.5, random
     return out
 
 
-def _walk_stats(joints: np.ndarray) -> tuple[float, float]:
-    """(speed m/s, straightness = net / path) of the pelvis's ground path of joints [T, 22, 3]."""
-    p = np.asarray(joints[:, 0, [0, 2]], dtype=np.float64)
-    path = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
-    net = float(np.linalg.norm(p[-1] - p[0]))
-    return path / max(len(p) - 1, 1) * FPS, (net / path if path > 1e-9 else 0.0)
+def _common_crops(sa: dict, sb: dict, rng, max_frames: int | None) -> list:
+    """Random crops of one common length ``T = min(len_a, len_b, max_frames)`` of two clips' joints
+    (float64 ``[T, 22, 3]`` each, as stored)."""
+    T = min(len(sa["joints"]), len(sb["joints"]))
+    if max_frames is not None:
+        T = min(T, int(max_frames))
+    crops = []
+    for s in (sa, sb):
+        start = int(rng.integers(0, len(s["joints"]) - T + 1))
+        crops.append(np.asarray(s["joints"][start:start + T], dtype=np.float64))
+    return crops
 
 
 def side_walk_pairs(singles: list, rng, n: int, *, gap: tuple = (0.7, 0.9), max_frames: int | None = None,
@@ -456,9 +456,9 @@ def side_walk_pairs(singles: list, rng, n: int, *, gap: tuple = (0.7, 0.9), max_
         j = np.asarray(s["joints"], dtype=np.float64)
         if "walk" not in s["caption"].lower() or len(j) < min_frames:
             continue
-        speed, straight = _walk_stats(j)
-        if straight >= min_straightness and speed > 0.3:
-            walks.append((s, speed))
+        st = person_stats(j)
+        if st["straightness"] >= min_straightness and st["speed_m_s"] > 0.3:
+            walks.append((s, st["speed_m_s"]))
     if len(walks) < 2:
         return []
     shared, own1, own2 = PAIR_CAPTIONS["synchronized walk"]
@@ -470,13 +470,8 @@ def side_walk_pairs(singles: list, rng, n: int, *, gap: tuple = (0.7, 0.9), max_
     while len(out) < n:
         a, b = couples[int(rng.integers(0, len(couples)))]
         sa, sb = walks[a][0], walks[b][0]
-        T = min(len(sa["joints"]), len(sb["joints"]))
-        if max_frames is not None:
-            T = min(T, int(max_frames))
         crops = []
-        for s in (sa, sb):
-            start = int(rng.integers(0, len(s["joints"]) - T + 1))
-            j = np.asarray(s["joints"][start:start + T], dtype=np.float64)
+        for j in _common_crops(sa, sb, rng, max_frames):
             j = j - np.array([j[0, 0, 0], 0.0, j[0, 0, 2]])
             j[..., 1] -= j[..., 1].min()
             d = j[-1, 0, [0, 2]]
@@ -485,6 +480,7 @@ def side_walk_pairs(singles: list, rng, n: int, *, gap: tuple = (0.7, 0.9), max_
         side = 1.0 if rng.random() < 0.5 else -1.0
         j2 = crops[1] + np.array([side * float(rng.uniform(*gap)), 0.0, 0.0])
         joints = np.stack([crops[0], j2])
+        T = len(joints[0])
         i = len(out)
         out.append({
             "name": f"walk2:{sa['name']}+{sb['name']}",
