@@ -419,6 +419,42 @@ def test_body_terms_measure_bone_stretch_and_jitter_in_cm2():
 
 
 # ---------------------------------------------------------------------------------------------- rigid bones
+
+
+def test_body_terms_foot_costs_planted_feet_that_glide():
+    """foot: the squared error of the planted foot joints' motion per frame, in cm², averaged over the
+    planted (joint, step) pairs; a body that moves as a whole costs it only where the data's foot is
+    planted, an offset costs nothing, and no planted foot means no cost."""
+    import torch as _t
+    from intercmdm_core.config import VAEConfig as _C
+    from intercmdm_core.motion.features import CONTACT, encode
+    from intercmdm_core.motion.skeleton import REST_OFFSETS, PARENTS
+    from intercmdm_core.model.vae import TemporalVAE as _V
+    vae = _V(_C(width=16, latent_dim=8))
+    rest = np.zeros((22, 3))
+    for k in range(1, 22):
+        rest[k] = rest[PARENTS[k]] + np.asarray(REST_OFFSETS)[k]
+    rest[:, 1] -= rest[:, 1].min()                                             # feet on the floor
+    j = np.repeat(rest[None], 9, 0)                                            # standing still: feet planted
+    x = _t.as_tensor(encode(j), dtype=_t.float32)[None]                       # [1, 8, 262]
+    assert float(x[0, :, CONTACT].min()) == 1.0
+    assert float(vae.body_terms(x, x)["foot"]) == 0.0
+    shifted = x.clone()
+    shifted[..., 0:66:3] += 0.05                                               # 5 cm offset in x: no motion error
+    assert float(vae.body_terms(x, shifted)["foot"]) == pytest.approx(0.0, abs=1e-6)
+    glide = x.clone()
+    glide[..., 2:66:3] += 0.01 * _t.arange(8.0)[None, :, None]                 # the whole body glides 1 cm/frame
+    t = vae.body_terms(x, glide)
+    assert float(t["foot"]) == pytest.approx(1.0, rel=1e-4)                    # 1 cm² per planted step
+    mask = _t.tensor([[True] * 5 + [False] * 3])
+    assert float(vae.body_terms(x, glide, mask)["foot"]) == pytest.approx(1.0, rel=1e-4)
+    # a body that walks (its feet not planted: the contact features are 0) costs nothing for the same glide
+    walk = j + np.linspace(0, 0.8, 9)[:, None, None] * np.array([0, 0, 1.0])   # 10 cm/frame: no contact
+    xw = _t.as_tensor(encode(walk), dtype=_t.float32)[None]
+    assert float(xw[0, :, CONTACT].max()) == 0.0
+    gw = xw.clone()
+    gw[..., 2:66:3] += 0.01 * _t.arange(8.0)[None, :, None]
+    assert float(vae.body_terms(xw, gw)["foot"]) == 0.0
 def _bone_lengths(vae, y):
     from intercmdm_core.motion.skeleton import PARENTS
     pos = vae.normalizer.denormalize(y)[..., :66].reshape(*y.shape[:-1], 22, 3)

@@ -35,7 +35,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import FRAMES_PER_LATENT, VAEConfig
-from ..motion.skeleton import PARENTS
+from ..motion.features import CONTACT
+from ..motion.skeleton import FOOT_JOINTS, PARENTS
 
 __all__ = [
     "CausalConv1d", "CausalResDown", "CausalResUp", "CausalStack", "TemporalVAE",
@@ -43,6 +44,7 @@ __all__ = [
 ]
 
 LOGVAR_MIN, LOGVAR_MAX = -30.0, 20.0
+_FEET = list(FOOT_JOINTS)   # the joints of the contact features, in their order
 
 
 # --------------------------------------------------------------------------------------------------
@@ -540,7 +542,7 @@ class TemporalVAE(nn.Module):
 
     def body_terms(self, x: torch.Tensor, recon: torch.Tensor, mask: torch.Tensor | None = None
                    ) -> dict[str, torch.Tensor]:
-        """Four errors of the decoded *joints* (262-d features only), in cm², from normalised `x`, `recon`
+        """Five errors of the decoded *joints* (262-d features only), in cm², from normalised `x`, `recon`
         `[N, T, D]` (denormalised here with `self.normalizer`):
 
         - `bone`: the squared error of the 21 bone lengths (joint to parent) of every frame, averaged
@@ -556,6 +558,10 @@ class TemporalVAE(nn.Module):
         - `floor`: the squared depth of decoded joints under the floor plane (y = 0) where the data's
           joint is not, `relu(min(y_data, 0) - y)²`, averaged over joints and real frames. A rigid leg
           that the decoder makes a little long reaches under the floor; this is its cost.
+        - `foot`: the squared error of the frame-to-frame motion of the foot joints (ankles, toes) where
+          the data's foot contact feature says the foot is planted, `|Δp̂ - Δp|²` over the steps t -> t+1
+          of planted joints, averaged over them (0 when no foot is planted). A decoder whose planted feet
+          move along with the body makes a walk glide instead of step; this is its cost.
 
         `mask` (optional, bool `[N, T]`, True = real frame) leaves padded frames out.
         """
@@ -569,15 +575,22 @@ class TemporalVAE(nn.Module):
         acc = (e[..., 2:, :, :] - 2 * e[..., 1:-1, :, :] + e[..., :-2, :, :]).pow(2).sum(-1).mean(-1)
         joint = e.pow(2).sum(-1).mean(-1)                                                # [..., T]
         floor = torch.relu(px[..., 1].clamp_max(0.0) - pr[..., 1]).pow(2).mean(-1)          # [..., T]
+        planted = (n.denormalize(x)[..., :-1, CONTACT] > 0.5).to(pr.dtype)         # [..., T-1, 4]
+        dfoot = (pr[..., 1:, _FEET, :] - pr[..., :-1, _FEET, :]) - \
+            (px[..., 1:, _FEET, :] - px[..., :-1, _FEET, :])
+        foot = dfoot.pow(2).sum(-1) * planted                                            # [..., T-1, 4]
         if mask is None:
-            return {"bone": bone.mean(), "acc": acc.mean(), "joint": joint.mean(), "floor": floor.mean()}
+            return {"bone": bone.mean(), "acc": acc.mean(), "joint": joint.mean(), "floor": floor.mean(),
+                    "foot": foot.sum() / planted.sum().clamp_min(1.0)}
         m = mask.to(device=x.device, dtype=torch.bool)
         m3 = (m[..., 2:] & m[..., 1:-1] & m[..., :-2]).to(acc.dtype)
+        m2 = (m[..., 1:] & m[..., :-1]).to(foot.dtype)[..., None]
         mf = m.to(bone.dtype)
         return {"bone": (bone * mf).sum() / mf.sum().clamp_min(1.0),
                 "acc": (acc * m3).sum() / m3.sum().clamp_min(1.0),
                 "joint": (joint * mf).sum() / mf.sum().clamp_min(1.0),
-                "floor": (floor * mf).sum() / mf.sum().clamp_min(1.0)}
+                "floor": (floor * mf).sum() / mf.sum().clamp_min(1.0),
+                "foot": (foot * m2).sum() / (planted * m2).sum().clamp_min(1.0)}
 
     def loss(self, x, recon, mu, logvar, mask=None, rec_weight: float = 1.0) -> torch.Tensor:
         """Scalar `rec_weight * MSE + kl_weight * KL` (see `loss_terms`)."""
