@@ -31,6 +31,46 @@ def test_foot_sliding_at_one_metre_per_second():
     assert np.isnan(PH.physics_stats(high)["skating_m_s"])
 
 
+def _walker(T=61, speed=1.0, glide=0.0):
+    """A schematic walk along +z at `speed` m/s: the pelvis moves steadily; each foot is planted for
+    half a 1 s cycle and swings forward (lifted at once, up to 10 cm) in the other half, so a planted
+    foot stays put. With
+    `glide` the planted foot slides along with the body at that share of its speed."""
+    j = standing(T)
+    t = np.arange(T) / FPS
+    j[..., 2] += speed * t[:, None]
+    for side, (ank, toe) in enumerate(((7, 10), (8, 11))):
+        phase = (t + 0.5 * side) % 1.0
+        stance = phase < 0.5
+        # the foot's own offset from the body along z: planted, it moves back at the body's speed
+        # (times 1 - glide); swinging, it comes forward again
+        back = np.where(stance, -(1 - glide) * speed * (phase - 0.25),
+                        (1 - glide) * speed * (phase - 0.75))
+        lift = np.where(stance, 0.0, 0.1 * np.sqrt(np.abs(np.sin(np.pi * (phase - 0.5) / 0.5))))
+        for k in (ank, toe):
+            j[:, k, 2] += back
+            j[:, k, 1] += lift
+    return j
+
+
+def test_step_share_tells_steps_from_a_glide():
+    walk = _walker()
+    # planted feet stay put: nearly all the travel is steps (the frames where a swing starts or ends,
+    # both feet on the floor, share the soft minimum with the swinging foot)
+    assert 0.8 < PH.step_share(walk[None]) <= 1.0
+    assert PH.physics_stats(walk)["step_share"] == pytest.approx(PH.step_share(walk[None]))
+    slide = standing(61)
+    slide[..., 2] += np.arange(61)[:, None] / FPS * 1.0                    # the whole body glides at 1 m/s
+    assert PH.step_share(slide[None]) == pytest.approx(0.0, abs=1e-9)
+    half = _walker(glide=0.5)                                              # planted feet slide at half speed
+    assert 0.35 < PH.step_share(half[None]) < 0.65
+    assert PH.step_share(standing()[None]) is None                        # standing still: no travel
+    assert PH.physics_stats(standing())["step_share"] is None
+    # a summary's worst step share is the smallest
+    s = PH.summarize([{**PH.physics_stats(walk), "name": "walk"}, {**PH.physics_stats(slide), "name": "slide"}])
+    assert s["worst_take"]["step_share"] == "slide" and s["worst"]["step_share"] == pytest.approx(0.0, abs=1e-9)
+
+
 def test_rigid_skeleton_has_zero_limb_variation_and_a_stretched_bone_has_its_own():
     T = 40
     base = rest_joints()
@@ -194,3 +234,4 @@ def test_real_cmu_pairs_are_clean(shared_data, capsys):
     assert s["penetration_max_m"] == 0.0
     assert 1.0 < s["pelvis_gap_min_m"] < 1.4                         # PAIRS.tsv: root gap 1.20 - 1.25 m
     assert s["jitter_m_s2"] < 8.0 and s["skating_m_s"] < 0.4
+    assert s["step_share"] is None                                    # squats in place: no travel

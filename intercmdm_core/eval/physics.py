@@ -21,6 +21,9 @@ SKATE_HEIGHT = {7: 0.12, 8: 0.12, 10: 0.05, 11: 0.05}
 FLOOR_DEPTH_M = 0.02          # "under the floor": a joint more than 2 cm below it
 FLOAT_HEIGHT_M = 0.10         # "floating": the lowest joint more than 10 cm above the floor
 PENETRATION_SHARE_M = 0.02    # a frame counts as inter-penetrating when an overlap is deeper than this
+STEP_FOOT_TAU_M = 0.02        # step share: the planted foot is a soft minimum of the foot heights, this soft
+STEP_MOVING_M_S = 0.3         # ... over the frames where the pelvis moves faster than this on the ground
+STEP_MIN_FRAMES = 15          # ... and at least this many of them (else None: the take stands still)
 BONES = tuple(range(1, NUM_JOINTS))
 
 # statistics and whether larger is worse (for the "worst" of a summary)
@@ -30,6 +33,7 @@ STAT_KEYS = {
     "limb_length_variation": True, "limb_length_variation_max": True, "jitter_m_s2": True,
     "penetration_max_m": True, "penetration_mean_m": True, "penetration_share": True,
     "joint_in_torso_share": True, "pelvis_gap_min_m": False, "pelvis_gap_median_m": False,
+    "step_share": False,
 }
 
 
@@ -58,6 +62,28 @@ def skating(j: np.ndarray, fps: float = FPS, floor: float = 0.0) -> float:
         return float("nan")
     speed = np.linalg.norm(feet[:, 1:, :, [0, 2]] - feet[:, :-1, :, [0, 2]], axis=-1) * fps
     return float(speed[low].mean())
+
+
+def step_share(j: np.ndarray, fps: float = FPS) -> float | None:
+    """How much of the body's travel its steps make: over the transitions t -> t+1 where a pelvis moves
+    faster than 0.3 m/s on the ground, the pelvis's ground velocity minus that of the planted foot (the
+    foot joints 7, 8, 10, 11 weighted by a soft minimum of their heights, 2 cm soft), projected on the
+    pelvis's direction of travel, summed, over the pelvis's ground path there. 1: the planted foot
+    stays put while the body moves over it (walking); 0: the feet move along with the body (a glide).
+    Pooled over people; None with fewer than 15 such transitions (a take that stands still)."""
+    feet = j[:, :, list(FOOT_JOINTS)]                                  # [P, T, 4, 3]
+    h = feet[..., 1]
+    w = np.exp(-(h - h.min(-1, keepdims=True)) / STEP_FOOT_TAU_M)
+    w /= w.sum(-1, keepdims=True)
+    w = 0.5 * (w[:, 1:] + w[:, :-1])                                   # [P, T-1, 4]
+    foot_v = (w[..., None] * (feet[:, 1:, :, [0, 2]] - feet[:, :-1, :, [0, 2]])).sum(2) * fps   # [P, T-1, 2]
+    pel_v = (j[:, 1:, 0, [0, 2]] - j[:, :-1, 0, [0, 2]]) * fps        # [P, T-1, 2]
+    speed = np.linalg.norm(pel_v, axis=-1)
+    moving = speed > STEP_MOVING_M_S
+    if int(moving.sum()) < STEP_MIN_FRAMES:
+        return None
+    along = ((pel_v - foot_v)[moving] * pel_v[moving]).sum(-1) / speed[moving]
+    return float(along.sum() / speed[moving].sum())
 
 
 def bone_lengths(j: np.ndarray) -> np.ndarray:
@@ -111,6 +137,7 @@ def physics_stats(joints, fps: float = FPS, floor: float = 0.0) -> dict:
         "limb_length_variation": var_mean,
         "limb_length_variation_max": var_max,
         "jitter_m_s2": jitter(j, fps),
+        "step_share": step_share(j, fps),
         "penetration_max_m": None, "penetration_mean_m": None, "penetration_share": None,
         "joint_in_torso_share": None, "pelvis_gap_min_m": None, "pelvis_gap_median_m": None,
     }
@@ -148,5 +175,5 @@ def summarize(takes: list) -> dict:
             "mean": mean, "worst": worst, "worst_take": worst_take}
 
 
-__all__ = ["physics_stats", "summarize", "skating", "limb_length_variation", "jitter",
+__all__ = ["physics_stats", "summarize", "skating", "step_share", "limb_length_variation", "jitter",
            "body_overlap_depth", "joint_in_torso", "bone_lengths", "STAT_KEYS"]
