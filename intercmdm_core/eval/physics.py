@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..motion.bodies import BODY_CAPSULES, capsule_overlaps, joint_in_torso
+from ..motion.cleanup import soft_lowest_weights
 from ..motion.skeleton import FOOT_JOINTS, NUM_JOINTS, PARENTS
 
 FPS = 30
@@ -72,9 +73,7 @@ def step_share(j: np.ndarray, fps: float = FPS) -> float | None:
     stays put while the body moves over it (walking); 0: the feet move along with the body (a glide).
     Pooled over people; None with fewer than 15 such transitions (a take that stands still)."""
     feet = j[:, :, list(FOOT_JOINTS)]                                  # [P, T, 4, 3]
-    h = feet[..., 1]
-    w = np.exp(-(h - h.min(-1, keepdims=True)) / STEP_FOOT_TAU_M)
-    w /= w.sum(-1, keepdims=True)
+    w = soft_lowest_weights(feet[..., 1], STEP_FOOT_TAU_M)
     w = 0.5 * (w[:, 1:] + w[:, :-1])                                   # [P, T-1, 4]
     foot_v = (w[..., None] * (feet[:, 1:, :, [0, 2]] - feet[:, :-1, :, [0, 2]])).sum(2) * fps   # [P, T-1, 2]
     pel_v = (j[:, 1:, 0, [0, 2]] - j[:, :-1, 0, [0, 2]]) * fps        # [P, T-1, 2]

@@ -568,14 +568,15 @@ class TemporalVAE(nn.Module):
         if x.shape[-1] != 262:
             raise ValueError(f"TemporalVAE.body_terms: needs the 262-d features, got {x.shape[-1]}")
         n = self.normalizer
-        px = n.denormalize(x)[..., :66].reshape(*x.shape[:-1], 22, 3) * 100.0       # cm
+        xd = n.denormalize(x)
+        px = xd[..., :66].reshape(*x.shape[:-1], 22, 3) * 100.0                     # cm
         pr = n.denormalize(recon)[..., :66].reshape(*x.shape[:-1], 22, 3) * 100.0
         bone = (_bone_lengths(pr) - _bone_lengths(px)).pow(2).mean(-1)                                             # [..., T]
         e = pr - px
         acc = (e[..., 2:, :, :] - 2 * e[..., 1:-1, :, :] + e[..., :-2, :, :]).pow(2).sum(-1).mean(-1)
         joint = e.pow(2).sum(-1).mean(-1)                                                # [..., T]
         floor = torch.relu(px[..., 1].clamp_max(0.0) - pr[..., 1]).pow(2).mean(-1)          # [..., T]
-        planted = (n.denormalize(x)[..., :-1, CONTACT] > 0.5).to(pr.dtype)         # [..., T-1, 4]
+        planted = (xd[..., :-1, CONTACT] > 0.5).to(pr.dtype)                         # [..., T-1, 4]
         dfoot = (pr[..., 1:, _FEET, :] - pr[..., :-1, _FEET, :]) - \
             (px[..., 1:, _FEET, :] - px[..., :-1, _FEET, :])
         foot = dfoot.pow(2).sum(-1) * planted                                            # [..., T-1, 4]

@@ -769,6 +769,15 @@ class Cleanup:
         return 1000.0 * self.seconds / self.frames if self.frames else float("nan")
 
 
+def soft_lowest_weights(heights, tau: float) -> np.ndarray:
+    """Weights over the last axis of ``heights`` (e.g. ``[..., 4]`` foot joints) that pick the lowest
+    softly: ``exp(-(h - min h) / tau)``, normalised to sum 1. The planted foot of the retarget's root
+    offsets and of `eval physics`' step share."""
+    h = np.asarray(heights)
+    w = np.exp(-(h - h.min(-1, keepdims=True)) / tau)
+    return w / w.sum(-1, keepdims=True)
+
+
 def planted_root_offsets(heights, errors, up, tau: float, leak: float, state=None):
     """Root offsets that keep a retargeted character's feet where the source's are (the Blender
     retarget's ground contact and foot lock; one implementation, here).
@@ -787,8 +796,7 @@ def planted_root_offsets(heights, errors, up, tau: float, leak: float, state=Non
     heights = np.asarray(heights, dtype=np.float64)
     e = np.asarray(errors, dtype=np.float64)
     up = np.asarray(up, dtype=np.float64)
-    w = np.exp(-(heights - heights.min(-1, keepdims=True)) / tau)
-    w /= w.sum(-1, keepdims=True)
+    w = soft_lowest_weights(heights, tau)
     err = np.sum(w[..., None] * e, 1)                                          # [n, 3]
     vert = (err @ up)[:, None] * up
     e_h = e - (e @ up)[..., None] * up
@@ -823,4 +831,4 @@ def cleanup_motion(joints, contacts=None, config: CleanupConfig | None = None, *
     return (res, cu) if return_pass else res
 
 
-__all__ = ["Cleanup", "cleanup_motion", "planted_root_offsets", "two_bone_ik", "kabsch", "quadratic_weights", "BLOCK_FRAMES"]
+__all__ = ["Cleanup", "cleanup_motion", "planted_root_offsets", "soft_lowest_weights", "two_bone_ik", "kabsch", "quadratic_weights", "BLOCK_FRAMES"]
