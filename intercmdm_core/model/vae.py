@@ -45,6 +45,7 @@ __all__ = [
 
 LOGVAR_MIN, LOGVAR_MAX = -30.0, 20.0
 _FEET = list(FOOT_JOINTS)   # the joints of the contact features, in their order
+TRAVEL_FRAMES = 8           # the horizon of `body_terms`' pelvis travel term (0.27 s at 30 fps)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -542,7 +543,7 @@ class TemporalVAE(nn.Module):
 
     def body_terms(self, x: torch.Tensor, recon: torch.Tensor, mask: torch.Tensor | None = None
                    ) -> dict[str, torch.Tensor]:
-        """Five errors of the decoded *joints* (262-d features only), in cm², from normalised `x`, `recon`
+        """Six errors of the decoded *joints* (262-d features only), in cm², from normalised `x`, `recon`
         `[N, T, D]` (denormalised here with `self.normalizer`):
 
         - `bone`: the squared error of the 21 bone lengths (joint to parent) of every frame, averaged
@@ -562,6 +563,10 @@ class TemporalVAE(nn.Module):
           the data's foot contact feature says the foot is planted, `|Δp̂ - Δp|²` over the steps t -> t+1
           of planted joints, averaged over them (0 when no foot is planted). A decoder whose planted feet
           move along with the body makes a walk glide instead of step; this is its cost.
+        - `travel`: the squared error of the pelvis's ground travel (x, z) over `TRAVEL_FRAMES` frames,
+          `|(p̂_{t+K} - p̂_t) - (p_{t+K} - p_t)|²` of joint 0, averaged over the real (t, t+K) pairs. An
+          offset costs nothing; a body that travels less (or more) than the data does, or drifts, costs
+          it. The foot term alone can be met by moving the body less; this term keeps the travel.
 
         `mask` (optional, bool `[N, T]`, True = real frame) leaves padded frames out.
         """
@@ -580,18 +585,24 @@ class TemporalVAE(nn.Module):
         dfoot = (pr[..., 1:, _FEET, :] - pr[..., :-1, _FEET, :]) - \
             (px[..., 1:, _FEET, :] - px[..., :-1, _FEET, :])
         foot = dfoot.pow(2).sum(-1) * planted                                            # [..., T-1, 4]
+        k = min(TRAVEL_FRAMES, x.shape[-2] - 1)
+        travel = ((pr[..., k:, 0, ::2] - pr[..., :-k, 0, ::2]) - (px[..., k:, 0, ::2] - px[..., :-k, 0, ::2])
+                  ).pow(2).sum(-1) if k > 0 else pr.new_zeros(*x.shape[:-2], 0)            # [..., T-k]
         if mask is None:
             return {"bone": bone.mean(), "acc": acc.mean(), "joint": joint.mean(), "floor": floor.mean(),
-                    "foot": foot.sum() / planted.sum().clamp_min(1.0)}
+                    "foot": foot.sum() / planted.sum().clamp_min(1.0),
+                    "travel": travel.sum() / max(1, travel.numel())}
         m = mask.to(device=x.device, dtype=torch.bool)
         m3 = (m[..., 2:] & m[..., 1:-1] & m[..., :-2]).to(acc.dtype)
         m2 = (m[..., 1:] & m[..., :-1]).to(foot.dtype)[..., None]
         mf = m.to(bone.dtype)
+        mk = (m[..., k:] & m[..., :-k]).to(travel.dtype) if k > 0 else travel
         return {"bone": (bone * mf).sum() / mf.sum().clamp_min(1.0),
                 "acc": (acc * m3).sum() / m3.sum().clamp_min(1.0),
                 "joint": (joint * mf).sum() / mf.sum().clamp_min(1.0),
                 "floor": (floor * mf).sum() / mf.sum().clamp_min(1.0),
-                "foot": (foot * m2).sum() / (planted * m2).sum().clamp_min(1.0)}
+                "foot": (foot * m2).sum() / (planted * m2).sum().clamp_min(1.0),
+                "travel": (travel * mk).sum() / mk.sum().clamp_min(1.0)}
 
     def loss(self, x, recon, mu, logvar, mask=None, rec_weight: float = 1.0) -> torch.Tensor:
         """Scalar `rec_weight * MSE + kl_weight * KL` (see `loss_terms`)."""
