@@ -1,6 +1,7 @@
 """The cached streaming engine (sampling/engine.py): equal to the uncached sampler for every mask,
 finality rules that matter, bounded cache memory, streaming, options. No test asserts a time."""
 import json
+import os
 
 import numpy as np
 import pytest
@@ -294,6 +295,8 @@ def test_bench_cli_smoke(capsys, tmp_path):
     data = json.loads(out.read_text())
     printed = json.loads(capsys.readouterr().out)
     assert printed["machine"]["torch_threads"] >= 1
+    if os.path.exists("/proc/cpuinfo"):                 # Linux: the CPU's family and model are named
+        assert {"cpu_family", "model"} <= set(printed["machine"]["cpu_id"])
     run = data["configs"][0]
     for key in ("first_block_s", "steady_fps", "total_s", "cached_vs_naive", "scaling", "gflops",
                 "roofline", "precisions", "caption_density", "caption_change_s", "threads"):

@@ -100,13 +100,18 @@ def machine_info() -> dict:
     import torch
 
     from ..sampling.engine import physical_cores
-    model = ""
+    model, ident = "", {}
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
+                key, _, val = line.partition(":")
+                key = key.strip()
+                if key == "model name" and not model:
+                    model = val.strip()
+                elif key in ("vendor_id", "cpu family", "model", "stepping") and key not in ident:
+                    ident[key] = val.strip()
+                elif not line.strip() and model:
+                    break      # the first processor's block is enough
     except OSError:
         pass
     try:
@@ -114,7 +119,11 @@ def machine_info() -> dict:
     except Exception:  # older torch
         cap = "unknown"
     flags = cpu_flags()
-    out = {"cpu": model or platform.processor(), "logical_cpus": os.cpu_count(),
+    # a model name such as "AMD EPYC" covers several generations: family / model / stepping tell them
+    # apart (family 23 = Zen 1/2, 25 = Zen 3/4 on AMD; 6 on Intel)
+    out = {"cpu": model or platform.processor(),
+           "cpu_id": {k.replace(" ", "_"): v for k, v in ident.items()},
+           "logical_cpus": os.cpu_count(),
            "physical_cores": physical_cores(), "torch_threads": torch.get_num_threads(),
            "torch": torch.__version__, "capability": cap, "flags": flags,
            "amx_bf16": flags["amx_bf16"], "avx512_bf16": flags["avx512_bf16"],
