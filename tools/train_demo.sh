@@ -81,6 +81,43 @@ if [ "$V5_STEPS" -gt 0 ]; then
     fi
     FINAL=$RUNS/v5_dit/final
 fi
+# 4. (off by default: V6=1 makes the fourteenth session's candidate, not shipped; model card, "Gliding
+#    feet") the whole VAE (encoder too) from v5's, with the metric joint term, the foot term and the
+#    pelvis travel term (docs/DESIGN.md "VAE"); v5's DiT continued on its latents with v5's flags; then
+#    the decoder alone on those latents with latent noise and a stronger acceleration term
+V6=${V6:-0}
+V6_VAE_STEPS=${V6_VAE_STEPS:-1200}
+V6_TERMS=(--set train.vae_joint_weight=0.006 --set train.vae_foot_weight=0.03 --set train.vae_travel_weight=0.005)
+V6_VAE_FLAGS=(--set vae.rigid_latents=$RIGID --set train.vae_batch_size=64 --set train.vae_lr=0.0001
+    --set train.vae_pos_weight=16.0 --set train.vae_vel_weight=4.0 --set train.vae_bone_aug=0.1
+    --set "train.lr_milestones=[0.8,0.95]" --set train.vae_bone_weight=0.005)
+if [ "$V6" -gt 0 ]; then
+    if [ ! -f "$RUNS/v6_vae/final/model.safetensors" ]; then
+    $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v6_vae --init $FINAL --preset demo \
+        --steps $V6_VAE_STEPS --ckpt-every 200 --log-every 10 --device auto --holdout "$HOLDOUT" \
+        "${V6_VAE_FLAGS[@]}" --set train.vae_acc_weight=0.01 "${V6_TERMS[@]}"
+    fi
+    if [ ! -f "$RUNS/v6_dit/final/model.safetensors" ]; then
+    $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $RUNS/v6_vae/final --init $FINAL --out $RUNS/v6_dit \
+        --preset demo --steps $V5_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
+        --independent-pairs 96 --independent-fraction 0.2 --mirror --yaws 4 \
+        --set vae.rigid_latents=$RIGID --set train.intrusion_weight=$INTRUSION --set train.intrusion_max_level=$INTRUSION_MAX_LEVEL --set train.distance_weight=$DISTANCE \
+        --set train.batch_size=16 --set train.seq_frames=144 --set train.lr=$DIT_LR \
+        --set "train.lr_milestones=[0.5,0.8]" --set train.symmetric_own_captions=true
+    fi
+    if [ ! -f "$RUNS/v6_dec/final/model.safetensors" ]; then
+    $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v6_dec --init $RUNS/v6_vae/final --preset demo \
+        --steps $VAE_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
+        "${V6_VAE_FLAGS[@]}" --set train.vae_acc_weight=0.1 "${V6_TERMS[@]}" \
+        --set train.vae_decoder_only=true --set train.vae_latent_noise=0.3
+    fi
+    $PY - "$RUNS/v6_dit/final" "$RUNS/v6_dec/final" "$RUNS/v6" <<'PYEOF'
+import sys
+from intercmdm_core.checkpoint import replace_weights
+replace_weights(sys.argv[1], sys.argv[2], "vae", sys.argv[3])
+PYEOF
+    FINAL=$RUNS/v6
+fi
 rm -rf intercmdm_core/checkpoints/demo.new
 mkdir -p intercmdm_core/checkpoints/demo.new
 # $FINAL already carries the clean-up pass's settings of today's code (v4_base was written with them
