@@ -82,17 +82,26 @@ def peak_rss_mb() -> float:
 CPU_FLAGS = ("amx_bf16", "amx_tile", "amx_int8", "avx512_bf16", "avx512_vnni", "avx_vnni", "avx512f", "avx2")
 
 
-def cpu_flags() -> dict:
-    """The CPU flags that decide the fast precision: AMX, AVX-512-BF16, AVX-512-VNNI, AVX2 (/proc/cpuinfo)."""
-    flags = set()
+def first_cpu_info() -> dict:
+    """The first processor's block of /proc/cpuinfo as ``{key: value}`` (``{}`` where it is unreadable)."""
+    info = {}
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    break
+                if not line.strip():
+                    if info:
+                        break
+                    continue
+                key, _, val = line.partition(":")
+                info.setdefault(key.strip(), val.strip())
     except OSError:
         pass
+    return info
+
+
+def cpu_flags(info: dict | None = None) -> dict:
+    """The CPU flags that decide the fast precision: AMX, AVX-512-BF16, AVX-512-VNNI, AVX2 (/proc/cpuinfo)."""
+    flags = set((first_cpu_info() if info is None else info).get("flags", "").split())
     return {k: k in flags for k in CPU_FLAGS}
 
 
@@ -100,29 +109,17 @@ def machine_info() -> dict:
     import torch
 
     from ..sampling.engine import physical_cores
-    model, ident = "", {}
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                key, _, val = line.partition(":")
-                key = key.strip()
-                if key == "model name" and not model:
-                    model = val.strip()
-                elif key in ("vendor_id", "cpu family", "model", "stepping") and key not in ident:
-                    ident[key] = val.strip()
-                elif not line.strip() and model:
-                    break      # the first processor's block is enough
-    except OSError:
-        pass
+    info = first_cpu_info()
     try:
         cap = torch.backends.cpu.get_cpu_capability()
     except Exception:  # older torch
         cap = "unknown"
-    flags = cpu_flags()
+    flags = cpu_flags(info)
     # a model name such as "AMD EPYC" covers several generations: family / model / stepping tell them
     # apart (family 23 = Zen 1/2, 25 = Zen 3/4 on AMD; 6 on Intel)
-    out = {"cpu": model or platform.processor(),
-           "cpu_id": {k.replace(" ", "_"): v for k, v in ident.items()},
+    out = {"cpu": info.get("model name") or platform.processor(),
+           "cpu_id": {k.replace(" ", "_"): info[k] for k in ("vendor_id", "cpu family", "model", "stepping")
+                      if k in info},
            "logical_cpus": os.cpu_count(),
            "physical_cores": physical_cores(), "torch_threads": torch.get_num_threads(),
            "torch": torch.__version__, "capability": cap, "flags": flags,
