@@ -507,33 +507,31 @@ def test_body_terms_travel_costs_a_pelvis_that_travels_less_than_the_data():
     """travel: the squared error of the pelvis's ground travel (x, z) over TRAVEL_FRAMES frames, in cm²,
     averaged over the real (t, t + K) pairs; an offset or a change of height costs nothing, a body that
     covers 8 cm less per 8 frames costs 64 cm², and a padded frame is left out."""
-    import torch as _t
-    from intercmdm_core.config import VAEConfig as _C
     from intercmdm_core.motion.features import encode
     from intercmdm_core.motion.skeleton import REST_OFFSETS, PARENTS
-    from intercmdm_core.model.vae import TRAVEL_FRAMES, TemporalVAE as _V
+    from intercmdm_core.model.vae import TRAVEL_FRAMES
     assert TRAVEL_FRAMES == 8
-    vae = _V(_C(width=16, latent_dim=8))
+    vae = TemporalVAE(VAEConfig(width=16, latent_dim=8))
     rest = np.zeros((22, 3))
     for k in range(1, 22):
         rest[k] = rest[PARENTS[k]] + np.asarray(REST_OFFSETS)[k]
     rest[:, 1] -= rest[:, 1].min()
     walk = rest[None] + np.linspace(0, 0.6, 13)[:, None, None] * np.array([0, 0, 1.0])   # 5 cm/frame
-    x = _t.as_tensor(encode(walk), dtype=_t.float32)[None]                     # [1, 12, 262]
+    x = torch.as_tensor(encode(walk), dtype=torch.float32)[None]                     # [1, 12, 262]
     assert float(vae.body_terms(x, x)["travel"]) == 0.0
     moved = x.clone()
     moved[..., 0:66:3] += 0.05                                                 # 5 cm offset in x
     moved[..., 1:66:3] += 0.02                                                 # and 2 cm up: no travel error
     assert float(vae.body_terms(x, moved)["travel"]) == pytest.approx(0.0, abs=1e-5)
     slow = x.clone()
-    slow[..., 2:66:3] -= 0.01 * _t.arange(12.0)[None, :, None]                 # 1 cm/frame less forward
+    slow[..., 2:66:3] -= 0.01 * torch.arange(12.0)[None, :, None]                 # 1 cm/frame less forward
     assert float(vae.body_terms(x, slow)["travel"]) == pytest.approx(64.0, rel=1e-4)
     # only the pelvis counts: the arms alone lagging cost nothing
     arms = x.clone()
-    arms[..., 3 * 20 + 2] -= 0.01 * _t.arange(12.0)[None, :]                   # the left wrist lags
+    arms[..., 3 * 20 + 2] -= 0.01 * torch.arange(12.0)[None, :]                   # the left wrist lags
     assert float(vae.body_terms(x, arms)["travel"]) == pytest.approx(0.0, abs=1e-5)
     # a padded tail: the pairs that reach into it are left out (the mean is unchanged for this error)
-    mask = _t.tensor([[True] * 10 + [False] * 2])
+    mask = torch.tensor([[True] * 10 + [False] * 2])
     assert float(vae.body_terms(x, slow, mask)["travel"]) == pytest.approx(64.0, rel=1e-4)
     wild = slow.clone()
     wild[:, 10:, 2:66:3] += 5.0                                                # garbage in the padding
