@@ -26,6 +26,16 @@ INTRUSION_MAX_LEVEL=${INTRUSION_MAX_LEVEL:-0.3}
 DISTANCE=${DISTANCE:-0}
 # kept out of training, used for the reconstruction numbers of the model card
 HOLDOUT="20_05+21_05,007_10,005_16,006_09,002_03,60_12+61_12,94_14,135_05,test_jumping_1"
+# the flags every VAE stage shares, and those every DiT stage shares
+VAE_FLAGS=(--set vae.rigid_latents=$RIGID --set train.vae_batch_size=64 --set train.vae_lr=0.0001
+    --set train.vae_pos_weight=16.0 --set train.vae_vel_weight=4.0 --set train.vae_bone_aug=0.1
+    --set "train.lr_milestones=[0.8,0.95]" --set train.vae_bone_weight=0.005)
+DIT_FLAGS=(--preset demo --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT"
+    --independent-pairs 96 --independent-fraction 0.2 --mirror --yaws 4
+    --set vae.rigid_latents=$RIGID --set train.intrusion_weight=$INTRUSION
+    --set train.intrusion_max_level=$INTRUSION_MAX_LEVEL --set train.distance_weight=$DISTANCE
+    --set train.batch_size=16 --set train.seq_frames=144 --set train.lr=$DIT_LR
+    --set "train.lr_milestones=[0.5,0.8]")
 mkdir -p "$RUNS/v3"
 if [ ! -f "$RUNS/v3/model.safetensors" ]; then
     git archive "$V3_COMMIT" intercmdm_core/checkpoints/demo | tar -x -C "$RUNS/v3" --strip-components=3
@@ -34,10 +44,7 @@ fi
 if [ ! -f "$RUNS/v4_vae/final/model.safetensors" ]; then
 $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v4_vae --init $RUNS/v3 --preset demo \
     --steps $VAE_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
-    --set vae.rigid_latents=$RIGID \
-    --set train.vae_batch_size=64 --set train.vae_lr=0.0001 --set train.vae_pos_weight=16.0 \
-    --set train.vae_vel_weight=4.0 --set train.vae_bone_aug=0.1 --set "train.lr_milestones=[0.8,0.95]" \
-    --set train.vae_decoder_only=true --set train.vae_bone_weight=0.005 --set train.vae_acc_weight=0.01 \
+    "${VAE_FLAGS[@]}" --set train.vae_decoder_only=true --set train.vae_acc_weight=0.01 \
     --set train.vae_latent_noise=0.3
 fi
 # 2. the DiT from v3's weights (DIT_STEPS=0 keeps v3's DiT) on the same latents, with the torso-intrusion term (train.intrusion_weight,
@@ -58,11 +65,7 @@ with tempfile.TemporaryDirectory() as tmp:
 PYEOF
 if [ "$DIT_STEPS" -gt 0 ]; then
     $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $RUNS/v4_vae/final --init $RUNS/v4_base --out $RUNS/v4_dit \
-        --preset demo --steps $DIT_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
-        --independent-pairs 96 --independent-fraction 0.2 --mirror --yaws 4 \
-        --set vae.rigid_latents=$RIGID --set train.intrusion_weight=$INTRUSION --set train.intrusion_max_level=$INTRUSION_MAX_LEVEL --set train.distance_weight=$DISTANCE \
-        --set train.batch_size=16 --set train.seq_frames=144 --set train.lr=$DIT_LR \
-        --set "train.lr_milestones=[0.5,0.8]"
+        --steps $DIT_STEPS "${DIT_FLAGS[@]}"
     FINAL=$RUNS/v4_dit/final
 else
     FINAL=$RUNS/v4_base
@@ -73,11 +76,7 @@ fi
 if [ "$V5_STEPS" -gt 0 ]; then
     if [ ! -f "$RUNS/v5_dit/final/model.safetensors" ]; then
     $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $FINAL --init $FINAL --out $RUNS/v5_dit \
-        --preset demo --steps $V5_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
-        --independent-pairs 96 --independent-fraction 0.2 --mirror --yaws 4 \
-        --set vae.rigid_latents=$RIGID --set train.intrusion_weight=$INTRUSION --set train.intrusion_max_level=$INTRUSION_MAX_LEVEL --set train.distance_weight=$DISTANCE \
-        --set train.batch_size=16 --set train.seq_frames=144 --set train.lr=$DIT_LR \
-        --set "train.lr_milestones=[0.5,0.8]" --set train.symmetric_own_captions=true
+        --steps $V5_STEPS "${DIT_FLAGS[@]}" --set train.symmetric_own_captions=true
     fi
     FINAL=$RUNS/v5_dit/final
 fi
@@ -88,27 +87,20 @@ fi
 V6=${V6:-0}
 V6_VAE_STEPS=${V6_VAE_STEPS:-1200}
 V6_TERMS=(--set train.vae_joint_weight=0.006 --set train.vae_foot_weight=0.03 --set train.vae_travel_weight=0.005)
-V6_VAE_FLAGS=(--set vae.rigid_latents=$RIGID --set train.vae_batch_size=64 --set train.vae_lr=0.0001
-    --set train.vae_pos_weight=16.0 --set train.vae_vel_weight=4.0 --set train.vae_bone_aug=0.1
-    --set "train.lr_milestones=[0.8,0.95]" --set train.vae_bone_weight=0.005)
 if [ "$V6" -gt 0 ]; then
     if [ ! -f "$RUNS/v6_vae/final/model.safetensors" ]; then
     $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v6_vae --init $FINAL --preset demo \
         --steps $V6_VAE_STEPS --ckpt-every 200 --log-every 10 --device auto --holdout "$HOLDOUT" \
-        "${V6_VAE_FLAGS[@]}" --set train.vae_acc_weight=0.01 "${V6_TERMS[@]}"
+        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=0.01 "${V6_TERMS[@]}"
     fi
     if [ ! -f "$RUNS/v6_dit/final/model.safetensors" ]; then
     $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $RUNS/v6_vae/final --init $FINAL --out $RUNS/v6_dit \
-        --preset demo --steps $V5_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
-        --independent-pairs 96 --independent-fraction 0.2 --mirror --yaws 4 \
-        --set vae.rigid_latents=$RIGID --set train.intrusion_weight=$INTRUSION --set train.intrusion_max_level=$INTRUSION_MAX_LEVEL --set train.distance_weight=$DISTANCE \
-        --set train.batch_size=16 --set train.seq_frames=144 --set train.lr=$DIT_LR \
-        --set "train.lr_milestones=[0.5,0.8]" --set train.symmetric_own_captions=true
+        --steps $V5_STEPS "${DIT_FLAGS[@]}" --set train.symmetric_own_captions=true
     fi
     if [ ! -f "$RUNS/v6_dec/final/model.safetensors" ]; then
     $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v6_dec --init $RUNS/v6_vae/final --preset demo \
         --steps $VAE_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
-        "${V6_VAE_FLAGS[@]}" --set train.vae_acc_weight=0.1 "${V6_TERMS[@]}" \
+        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=0.1 "${V6_TERMS[@]}" \
         --set train.vae_decoder_only=true --set train.vae_latent_noise=0.3
     fi
     $PY - "$RUNS/v6_dit/final" "$RUNS/v6_dec/final" "$RUNS/v6" <<'PYEOF'
