@@ -196,6 +196,31 @@ def test_summary_mean_and_worst():
     assert s["worst"]["pelvis_gap_min_m"] == 1.0 and s["worst_take"]["pelvis_gap_min_m"] == "a"
 
 
+def test_segment_stats_are_the_statistics_of_each_segments_frames():
+    T = 40
+    a, b = standing(T), standing(T)
+    b[..., 0] += 1.0
+    t = np.arange(T) / FPS
+    b[20:, :, 2] += 0.5 * 3.0 * (t[20:, None] - t[20]) ** 2      # person 2 accelerates in segment 2 only
+    j = np.stack([a, b])
+    segs = PH.segment_stats(j, [0, 20, T], ["stand", "run off"])
+    assert [(s["segment"], s["caption"], s["start"], s["frames"]) for s in segs] == [
+        (0, "stand", 0, 20), (1, "run off", 20, 20)]
+    assert segs[0]["jitter_m_s2"] == pytest.approx(0.0, abs=1e-9)
+    assert segs[1]["jitter_m_s2"] == pytest.approx(PH.physics_stats(j[:, 20:])["jitter_m_s2"], rel=1e-12)
+    assert segs[1]["jitter_m_s2"] == pytest.approx(3.0 / 2, rel=1e-6)    # one of the two people moves
+    assert set(PH.SEGMENT_KEYS) <= set(segs[1])
+    summ = PH.summarize_segments([{"segments": segs}, {"segments": PH.segment_stats(j[:, ::-1], [0, 20, T])}])
+    assert [s["takes"] for s in summ] == [2, 2] and summ[0]["caption"] == "stand"
+    assert summ[0]["worst"]["jitter_m_s2"] == pytest.approx(3.0 / 2, rel=1e-6)   # reversed: the run first
+    for bad in ([0, T], [0, 20, T + 1], [5, 20, T], [0, 30, 20, T]):
+        if len(bad) == 2:
+            assert len(PH.segment_stats(j, bad)) == 1
+            continue
+        with pytest.raises(ValueError, match="boundaries"):
+            PH.segment_stats(j, bad)
+
+
 def _write_motion(path, joints):
     np.savez_compressed(path, joints=joints.astype(np.float32), fps=np.int32(30))
 
@@ -214,6 +239,24 @@ def test_cli_physics_on_motion_files(tmp_path, capsys):
     assert t1["skating_m_s"] == pytest.approx(0.0, abs=1e-6)
     assert out["summary"]["worst"]["skating_m_s"] == pytest.approx(0.5, abs=1e-5)
     assert out["summary"]["worst_take"]["pelvis_gap_min_m"] == "m"
+
+
+def test_cli_physics_reports_each_segment_of_a_take(tmp_path, capsys):
+    a, b = standing(30), standing(30)
+    b[..., 0] += 1.0
+    b[15:, :, 2] += np.arange(15)[:, None] / FPS * 1.0            # person 2 walks off in segment 2
+    np.savez_compressed(tmp_path / "two.npz", joints=np.stack([a, b]).astype(np.float32), fps=np.int32(30),
+                        boundaries=np.array([0, 15, 30], dtype=np.int32), captions=np.array(["stand", "walk"]))
+    _write_motion(tmp_path / "one.npz", np.stack([a, b]))
+    assert main(["eval", "physics", "--motion", str(tmp_path / "two.npz"), str(tmp_path / "one.npz")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    two, one = out["takes"]
+    assert "segments" not in one                                  # one segment: the take's own row says it all
+    assert [s["caption"] for s in two["segments"]] == ["stand", "walk"]
+    assert two["segments"][0]["skating_m_s"] == pytest.approx(0.0, abs=1e-6)
+    assert two["segments"][1]["skating_m_s"] == pytest.approx(0.5, abs=1e-5)   # one of two people slides
+    assert [s["segment"] for s in out["summary"]["segments"]] == [0, 1]
+    assert out["summary"]["segments"][1]["worst"]["skating_m_s"] == pytest.approx(0.5, abs=1e-5)
 
 
 def test_cli_physics_errors(tmp_path, capsys):

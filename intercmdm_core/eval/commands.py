@@ -821,10 +821,16 @@ def physics_bvh_take(files) -> tuple:
     return f"{files[0].stem}+{files[1].stem}", np.stack([j1, j2])
 
 
-def physics_take(name: str, joints, *, fps: float = 30.0, extra: dict | None = None) -> dict:
-    """One take's row of `eval physics`: `{"name", **physics_stats(joints), **extra}`."""
-    from .physics import physics_stats
-    return {"name": name, **physics_stats(joints, fps=fps), **(extra or {})}
+def physics_take(name: str, joints, *, fps: float = 30.0, extra: dict | None = None,
+                 boundaries=None, captions=()) -> dict:
+    """One take's row of `eval physics`: `{"name", **physics_stats(joints), **extra}`; a take of more
+    than one segment (``boundaries``: start frames, then the end) also gets ``segments``, the
+    statistics of each segment on its own frames (`physics.segment_stats`)."""
+    from .physics import physics_stats, segment_stats
+    row = {"name": name, **physics_stats(joints, fps=fps), **(extra or {})}
+    if boundaries is not None and len(boundaries) > 2:
+        row["segments"] = segment_stats(joints, boundaries, captions, fps=fps)
+    return row
 
 
 def physics_cleaned(joints, fixed=()) -> tuple:
@@ -840,8 +846,14 @@ def physics_cleaned(joints, fixed=()) -> tuple:
 
 
 def physics_report(takes: list) -> dict:
-    from .physics import summarize
-    return {"takes": takes, "summary": summarize(takes)}
+    """`{"takes", "summary"}`; where the takes have segments, `summary.segments` holds their
+    statistics per segment over the takes (`physics.summarize_segments`)."""
+    from .physics import summarize, summarize_segments
+    summary = summarize(takes)
+    segments = summarize_segments(takes)
+    if segments:
+        summary["segments"] = segments
+    return {"takes": takes, "summary": summary}
 
 
 @_sub("physics", "foot skating, floor, floating, limb lengths, jitter, inter-person penetration, pelvis gap")
@@ -885,7 +897,8 @@ def cmd_physics(argv):
             joints, extra = m.joints, {"file": str(f)}
             if a.cleanup:
                 joints, extra["cleanup"] = physics_cleaned(joints)
-            takes.append(physics_take(Path(f).stem, joints, fps=m.fps, extra=extra))
+            takes.append(physics_take(Path(f).stem, joints, fps=m.fps, extra=extra,
+                                      boundaries=m.boundaries, captions=m.captions))
     elif a.bvh:
         name, joints = physics_bvh_take(a.bvh)
         extra = {"files": [Path(f).name for f in a.bvh]}
@@ -912,7 +925,8 @@ def cmd_physics(argv):
                 path = Path(a.save_dir) / f"{name}.npz"
                 m.save_npz(path)
                 extra["npz"] = str(path)
-            takes.append(physics_take(name, m.joints, fps=m.fps, extra=extra))
+            takes.append(physics_take(name, m.joints, fps=m.fps, extra=extra,
+                                      boundaries=m.boundaries, captions=m.captions))
     out = {**info, **physics_report(takes)}
     costs = [t["cleanup"]["ms_per_frame"] for t in takes if "cleanup" in t]
     if costs:

@@ -174,5 +174,51 @@ def summarize(takes: list) -> dict:
             "mean": mean, "worst": worst, "worst_take": worst_take}
 
 
-__all__ = ["physics_stats", "summarize", "skating", "step_share", "limb_length_variation", "jitter",
+# the statistics reported per segment of a multi-segment take (`segment_stats`)
+SEGMENT_KEYS = ("jitter_m_s2", "skating_m_s", "step_share", "joint_in_torso_share", "pelvis_gap_min_m",
+                "pelvis_gap_median_m", "floor_penetration_share", "limb_length_variation_max")
+
+
+def segment_stats(joints, boundaries, captions=(), fps: float = FPS, floor: float = 0.0) -> list:
+    """`physics_stats` of every segment of a take on its own frames, so that a take that mixes kinds
+    of motion (a greeting, then salsa) is compared with real motion of each kind: one dict per
+    segment, ``{"segment": i, "caption", "start", "frames", **SEGMENT_KEYS}``. ``boundaries`` are the
+    segments' start frames followed by the take's end (`Motion.boundaries`). A segment of fewer than 3
+    frames (too short for an acceleration) gets its ``start`` and ``frames`` only."""
+    j = _joints(joints)
+    b = [int(x) for x in np.asarray(boundaries).reshape(-1)]
+    if len(b) < 2 or b[0] != 0 or b[-1] != j.shape[1] or any(x >= y for x, y in zip(b, b[1:])):
+        raise ValueError(f"boundaries: expected increasing start frames from 0 and the take's end "
+                         f"({j.shape[1]}), got {b}")
+    caps = list(captions)
+    out = []
+    for i, (lo, hi) in enumerate(zip(b, b[1:])):
+        row = {"segment": i, "caption": caps[i] if i < len(caps) else None, "start": lo, "frames": hi - lo}
+        if hi - lo >= 3:
+            st = physics_stats(j[:, lo:hi], fps=fps, floor=floor)
+            row.update({k: st[k] for k in SEGMENT_KEYS})
+        out.append(row)
+    return out
+
+
+def summarize_segments(takes: list) -> list:
+    """Per segment index over takes that carry ``segments`` (`segment_stats`; takes of one timeline,
+    so segment i is the same caption in each): ``{"segment", "caption", "takes", "mean", "worst"}``
+    for every key of SEGMENT_KEYS, mean weighted by frames, worst as in `summarize`."""
+    rows = [t["segments"] for t in takes if t.get("segments")]
+    if not rows:
+        return []
+    out = []
+    for i in range(max(len(r) for r in rows)):
+        segs = [dict(r[i], name=f"s{i}") for r in rows if i < len(r) and "jitter_m_s2" in r[i]]
+        if not segs:
+            continue
+        s = summarize(segs)
+        out.append({"segment": i, "caption": segs[0]["caption"], "takes": len(segs),
+                    "mean": {k: s["mean"][k] for k in SEGMENT_KEYS},
+                    "worst": {k: s["worst"][k] for k in SEGMENT_KEYS}})
+    return out
+
+
+__all__ = ["physics_stats", "summarize", "segment_stats", "summarize_segments", "SEGMENT_KEYS", "skating", "step_share", "limb_length_variation", "jitter",
            "body_overlap_depth", "joint_in_torso", "bone_lengths", "STAT_KEYS"]
