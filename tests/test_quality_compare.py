@@ -1,0 +1,102 @@
+"""The checkpoint comparison (`bench/quality/compare.py`): which evaluations it runs, that it runs them
+through the CLI and resumes, and that its table reads the numbers the evaluations wrote."""
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from intercmdm_core.eval.commands import physics_report, physics_take
+
+SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "quality" / "compare.py"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("quality_compare", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _standing(T, dx=0.0, speed=0.0):
+    from intercmdm_core.motion.skeleton import rest_joints
+    j = rest_joints()
+    j[:, 1] -= j[:, 1].min() - 0.01
+    j = np.repeat(j[None], T, axis=0)
+    j[..., 0] += dx
+    j[..., 2] += np.arange(T)[:, None] / 30.0 * speed
+    return j
+
+
+def test_the_jobs_cover_every_evaluation(tmp_path):
+    m = _module()
+    ck = [("a", str(tmp_path)), ("b", str(tmp_path))]
+    todo = m.jobs(ck, m.KINDS, tmp_path / "no_cmu")
+    names = [rel for rel, _ in todo]
+    assert len(names) == len(set(names))
+    per = 2 * len(m.PHYSICS) + 2 * len(m.TIMELINES) + 2 * 4 + 1          # no recon without the data
+    assert len(todo) == 2 * per and not any("recon" in n or n.startswith("real/") for n in names)
+    raw = dict(todo)["a/phys_raw_squats.json"]
+    assert raw[:3] == ["eval", "physics", "--generate"] and "--no-cleanup" in raw and raw[-2:] == ["--checkpoint", str(tmp_path)]
+    assert "--no-cleanup" not in dict(todo)["b/tl_clean_demo.json"]
+    assert dict(todo)["a/caps_raw_3.json"][:4] == ["eval", "captions", "--seed", "3"]
+    assert [r for r, _ in m.jobs(ck[:1], ["long"], tmp_path)] == ["a/long.json"]
+    with pytest.raises(Exception, match="LABEL"):
+        m.checkpoint_arg(str(tmp_path / "missing"))
+    assert m.checkpoint_arg(f"v5={tmp_path}") == ("v5", str(tmp_path))
+
+
+def test_runs_through_the_cli_resumes_and_reports_failures(tmp_path):
+    m = _module()
+    np.savez_compressed(tmp_path / "take.npz", joints=np.stack([_standing(20), _standing(20, 1.0, 1.0)]).astype(np.float32),
+                        fps=np.int32(30))
+    todo = [("x/tl_raw_demo.json", ["eval", "physics", "--motion", str(tmp_path / "take.npz")]),
+            ("x/broken.json", ["eval", "physics", "--motion", str(tmp_path / "nope.npz")])]
+    out = tmp_path / "out"
+    logs = []
+    failed = m.run_jobs(todo, out, 2, log=logs.append)
+    assert [rel for rel, _ in failed] == ["x/broken.json"]
+    d = json.loads((out / "x/tl_raw_demo.json").read_text())
+    assert d["takes"][0]["skating_m_s"] == pytest.approx(0.5, abs=1e-5)     # what the CLI measured
+    assert m.run_jobs(todo[:1], out, 1, log=logs.append) == [] and "1 of 1 evaluations already done" in logs[-1]
+
+
+def test_the_table_shows_what_the_evaluations_wrote(tmp_path):
+    m = _module()
+    folder = tmp_path / "a"
+    folder.mkdir()
+    for kind, speed in (("raw", 1.0), ("clean", 0.0)):
+        for t in m.PHYSICS:
+            takes = [physics_take(f"{t}_s{s}", np.stack([_standing(30), _standing(30, 1.0, speed * (s + 1))]))
+                     for s in range(2)]
+            (folder / f"phys_{kind}_{t}.json").write_text(json.dumps(physics_report(takes)))
+    segs = np.stack([_standing(30), _standing(30, 1.0, 1.0)])
+    take = physics_take("demo_s0", segs, boundaries=[0, 15, 30], captions=["greet", "salsa"])
+    (folder / "tl_clean_demo.json").write_text(json.dumps(physics_report([take])))
+    caps = {"passed": 4, "of": 6, "takes": [{"name": "squats", "pass": True}, {"name": "salsa", "pass": False}]}
+    (folder / "caps_raw_0.json").write_text(json.dumps(caps))
+    (folder / "caps_raw_1.json").write_text(json.dumps(dict(caps, passed=5)))
+    (folder / "long.json").write_text(json.dumps({"strategies": {"latent": {"bnb_ratio": 1.25, "pos_disc": 0.02}}}))
+    s = m.summarize_checkpoint(folder)
+    assert s["physics raw"]["skating_m_s"][0] == pytest.approx(1.0, abs=1e-5)     # seed 1 slides at 2 m/s, one person
+    assert s["physics clean"]["skating_m_s"][0] == pytest.approx(0.0, abs=1e-6)
+    assert s["captions raw"]["passed"] == 9 and s["captions raw"]["per_entry"]["salsa"] == (0, 2)
+    assert [g["caption"] for g in s["demo clean"]["segments"]] == ["greet", "salsa"]
+    text = m.table({"a": s}, {})
+    assert "| captions raw: checks passed | 9 of 12 |" in text
+    assert "| long horizon B/NB | 1.25 |" in text
+    assert "| physics raw: skating m/s, worst (mean) | 1.00 (0.75) |" in text
+    assert "demo clean: segment 2 jitter (salsa)" in text
+
+
+def test_real_mocap_reference(shared_data, tmp_path):
+    m = _module()
+    pairs = m.real_pairs(shared_data / "cmu")
+    names = [n for n, _, _ in pairs]
+    assert "pair_22_14" in names and "salsa_01" in names and all(a.is_file() and b.is_file() for _, a, b in pairs)
+    name, a, b = next(p for p in pairs if p[0] == "pair_22_14")
+    assert m.run_jobs([(f"real/{name}.json", ["eval", "physics", "--bvh", str(a), str(b)])], tmp_path, 1,
+                      log=lambda _: None) == []
+    real = m.summarize_real(tmp_path / "real")
+    assert real["cmu pairs"]["joint_in_torso_share"][0] == 0.0 and real["cmu pairs"]["jitter_m_s2"][1] < 6.0
