@@ -35,13 +35,13 @@ def test_the_jobs_cover_every_evaluation(tmp_path):
     todo = m.jobs(ck, m.KINDS, tmp_path / "no_cmu")
     names = [rel for rel, _ in todo]
     assert len(names) == len(set(names))
-    per = 2 * len(m.PHYSICS) + 2 * len(m.TIMELINES) + 2 * 4 + 1          # no recon without the data
+    per = 2 * len(m.PHYSICS) + 2 * len(m.TIMELINES) + 2 * 4 + 3          # no recon without the data
     assert len(todo) == 2 * per and not any("recon" in n or n.startswith("real/") for n in names)
     raw = dict(todo)["a/phys_raw_squats.json"]
     assert raw[:3] == ["eval", "physics", "--generate"] and "--no-cleanup" in raw and raw[-2:] == ["--checkpoint", str(tmp_path)]
     assert "--no-cleanup" not in dict(todo)["b/tl_clean_demo.json"]
     assert dict(todo)["a/caps_raw_3.json"][:4] == ["eval", "captions", "--seed", "3"]
-    assert [r for r, _ in m.jobs(ck[:1], ["long"], tmp_path)] == ["a/long.json"]
+    assert [r for r, _ in m.jobs(ck[:1], ["long"], tmp_path)] == ["a/long_0.json", "a/long_1.json", "a/long_2.json"]
     with pytest.raises(Exception, match="LABEL"):
         m.checkpoint_arg(str(tmp_path / "missing"))
     assert m.checkpoint_arg(f"v5={tmp_path}") == ("v5", str(tmp_path))
@@ -77,7 +77,8 @@ def test_the_table_shows_what_the_evaluations_wrote(tmp_path):
     caps = {"passed": 4, "of": 6, "takes": [{"name": "squats", "pass": True}, {"name": "salsa", "pass": False}]}
     (folder / "caps_raw_0.json").write_text(json.dumps(caps))
     (folder / "caps_raw_1.json").write_text(json.dumps(dict(caps, passed=5)))
-    (folder / "long.json").write_text(json.dumps({"strategies": {"latent": {"bnb_ratio": 1.25, "pos_disc": 0.02}}}))
+    for i, r in enumerate((1.25, 1.05)):
+        (folder / f"long_{i}.json").write_text(json.dumps({"strategies": {"latent": {"bnb_ratio": r, "pos_disc": 0.02}}}))
     s = m.summarize_checkpoint(folder)
     assert s["physics raw"]["skating_m_s"][0] == pytest.approx(1.0, abs=1e-5)     # seed 1 slides at 2 m/s, one person
     assert s["physics clean"]["skating_m_s"][0] == pytest.approx(0.0, abs=1e-6)
@@ -85,7 +86,7 @@ def test_the_table_shows_what_the_evaluations_wrote(tmp_path):
     assert [g["caption"] for g in s["demo clean"]["segments"]] == ["greet", "salsa"]
     text = m.table({"a": s}, {})
     assert "| captions raw: checks passed | 9 of 12 |" in text
-    assert "| long horizon B/NB | 1.25 |" in text
+    assert "| long horizon B/NB, mean (per seed) | 1.15 (1.25 1.05) |" in text
     assert "| physics raw: skating m/s, worst (mean) | 1.00 (0.75) |" in text
     assert "demo clean: segment 2 jitter (salsa)" in text
 

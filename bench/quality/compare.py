@@ -12,7 +12,7 @@ them and reads their JSON), one process per evaluation, `--jobs` at a time, each
   per-segment statistics;
 - `captions`: `eval captions`, seeds 0-3, raw and cleaned;
 - `recon`: `eval recon --physics` on the held-out items (needs the CMU data);
-- `long`: `eval long-horizon` (latent rollout) on cmu_long.json, seed 0;
+- `long`: `eval long-horizon` (latent rollout) on cmu_long.json, seeds 0-2;
 - `real`: `eval physics --bvh` on the real CMU pairs and salsa trials (once, not per checkpoint).
 
 Results land in OUT/<label>/<evaluation>.json (OUT/real/ for the mocap); an evaluation whose JSON is
@@ -51,7 +51,7 @@ def checkpoint_arg(text: str) -> tuple:
     return label, path
 
 
-def jobs(checkpoints, kinds, cmu: Path, physics_seeds=6, timeline_seeds=8, caption_seeds=4) -> list:
+def jobs(checkpoints, kinds, cmu: Path, physics_seeds=6, timeline_seeds=8, caption_seeds=4, long_seeds=3) -> list:
     """[(output json, argv of `intercmdm ...`)] for every evaluation asked for."""
     out = []
     for label, ck in checkpoints:
@@ -77,9 +77,10 @@ def jobs(checkpoints, kinds, cmu: Path, physics_seeds=6, timeline_seeds=8, capti
             out.append((f"{label}/recon.json",
                         ["eval", "recon", "--data", f"cmu:{cmu}", "--names", HOLDOUT, "--physics", *c]))
         if "long" in kinds:
-            out.append((f"{label}/long.json",
-                        ["eval", "long-horizon", "--timeline", str(ROOT / "presets/timelines/cmu_long.json"),
-                         "--seed", "0", "--strategy", "latent", *c]))
+            for s in range(long_seeds):
+                out.append((f"{label}/long_{s}.json",
+                            ["eval", "long-horizon", "--timeline", str(ROOT / "presets/timelines/cmu_long.json"),
+                             "--seed", str(s), "--strategy", "latent", *c]))
     if "real" in kinds:
         for name, a, b in real_pairs(cmu):
             out.append((f"real/{name}.json", ["eval", "physics", "--bvh", str(a), str(b)]))
@@ -208,9 +209,11 @@ def summarize_checkpoint(folder: Path) -> dict:
         items = {it["name"]: it["mpjpe"]["overall"] for it in d["items"]}
         res["recon"] = {"mean_mpjpe_m": d["summary"]["mean_mpjpe"], "max_mpjpe_m": max(items.values()),
                         "worst_item": max(items, key=items.get)}
-    d = _load(folder / "long.json")
-    if d:
-        res["long"] = {"bnb_ratio": d["strategies"]["latent"]["bnb_ratio"], "pos_disc": d["strategies"]["latent"]["pos_disc"]}
+    longs = [d["strategies"]["latent"] for d in (_load(p) for p in sorted(folder.glob("long_*.json"))) if d]
+    if longs:
+        res["long"] = {"bnb_ratio": float(np.mean([x["bnb_ratio"] for x in longs])),
+                       "bnb_ratios": [x["bnb_ratio"] for x in longs],
+                       "pos_disc": float(np.mean([x["pos_disc"] for x in longs]))}
     return res
 
 
@@ -259,7 +262,9 @@ def table(summaries: dict, real: dict) -> str:
             [f"{s['recon']['mean_mpjpe_m']:.3f} ({s['recon']['max_mpjpe_m']:.3f} {s['recon']['worst_item']})"
              if "recon" in s else "–" for s in summaries.values()])
     if any("long" in s for s in summaries.values()):
-        row("long horizon B/NB", [f"{s['long']['bnb_ratio']:.2f}" if "long" in s else "–" for s in summaries.values()])
+        row("long horizon B/NB, mean (per seed)",
+            [f"{s['long']['bnb_ratio']:.2f} ({' '.join(f'{x:.2f}' for x in s['long']['bnb_ratios'])})" if "long" in s else "–"
+             for s in summaries.values()])
     out = "\n".join(lines)
     if real:
         rl = ["| real mocap | " + " | ".join(t for _, _, _, t in PHYS_ROWS) + " |", "|" + "---|" * (len(PHYS_ROWS) + 1)]
