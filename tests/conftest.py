@@ -37,6 +37,20 @@ def open_pipe():
 
 
 @pytest.fixture
+def bench_script():
+    """Load a script of bench/ as a module: `bench_script("quality/compare.py")`."""
+    import importlib.util
+
+    def load(rel: str):
+        path = Path(__file__).resolve().parents[1] / "bench" / rel
+        spec = importlib.util.spec_from_file_location(path.stem, path)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    return load
+
+
+@pytest.fixture
 def shared_data():
     """Path to ../shared/data; tests that need it are skipped on a user's clone without it."""
     if not (SHARED_DATA / "cmu").is_dir():

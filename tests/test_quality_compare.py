@@ -1,22 +1,13 @@
 """The checkpoint comparison (`bench/quality/compare.py`): which evaluations it runs, that it runs them
 through the CLI and resumes, and that its table reads the numbers the evaluations wrote."""
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from intercmdm_core.eval.commands import physics_report, physics_take
 
-SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "quality" / "compare.py"
 
-
-def _module():
-    spec = importlib.util.spec_from_file_location("quality_compare", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _standing(T, dx=0.0, speed=0.0):
@@ -29,8 +20,8 @@ def _standing(T, dx=0.0, speed=0.0):
     return j
 
 
-def test_the_jobs_cover_every_evaluation(tmp_path):
-    m = _module()
+def test_the_jobs_cover_every_evaluation(bench_script, tmp_path):
+    m = bench_script("quality/compare.py")
     ck = [("a", str(tmp_path)), ("b", str(tmp_path))]
     todo = m.jobs(ck, m.KINDS, tmp_path / "no_cmu")
     names = [rel for rel, _ in todo]
@@ -47,8 +38,8 @@ def test_the_jobs_cover_every_evaluation(tmp_path):
     assert m.checkpoint_arg(f"v5={tmp_path}") == ("v5", str(tmp_path))
 
 
-def test_runs_through_the_cli_resumes_and_reports_failures(tmp_path):
-    m = _module()
+def test_runs_through_the_cli_resumes_and_reports_failures(bench_script, tmp_path):
+    m = bench_script("quality/compare.py")
     np.savez_compressed(tmp_path / "take.npz", joints=np.stack([_standing(20), _standing(20, 1.0, 1.0)]).astype(np.float32),
                         fps=np.int32(30))
     todo = [("x/tl_raw_demo.json", ["eval", "physics", "--motion", str(tmp_path / "take.npz")]),
@@ -62,8 +53,8 @@ def test_runs_through_the_cli_resumes_and_reports_failures(tmp_path):
     assert m.run_jobs(todo[:1], out, 1, log=logs.append) == [] and "1 of 1 evaluations already done" in logs[-1]
 
 
-def test_the_table_shows_what_the_evaluations_wrote(tmp_path):
-    m = _module()
+def test_the_table_shows_what_the_evaluations_wrote(bench_script, tmp_path):
+    m = bench_script("quality/compare.py")
     folder = tmp_path / "a"
     folder.mkdir()
     for kind, speed in (("raw", 1.0), ("clean", 0.0)):
@@ -91,8 +82,8 @@ def test_the_table_shows_what_the_evaluations_wrote(tmp_path):
     assert "demo clean: segment 2 jitter (salsa)" in text
 
 
-def test_real_mocap_reference(shared_data, tmp_path):
-    m = _module()
+def test_real_mocap_reference(bench_script, shared_data, tmp_path):
+    m = bench_script("quality/compare.py")
     pairs = m.real_pairs(shared_data / "cmu")
     names = [n for n, _, _ in pairs]
     assert "pair_22_14" in names and "salsa_01" in names and all(a.is_file() and b.is_file() for _, a, b in pairs)

@@ -1,24 +1,15 @@
 """The VAE basis experiment (`bench/vae_basis/basis_ab.py`): each basis gives the positions back exactly,
 and the ones that should not need the take's start from outside do not."""
-import importlib.util
-from pathlib import Path
 
 import pytest
 import torch
 
-SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "vae_basis" / "basis_ab.py"
 
-
-def _module():
-    spec = importlib.util.spec_from_file_location("basis_ab", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.mark.parametrize("basis,dim", [("absolute", 262), ("trajectory", 262), ("hybrid", 264)])
-def test_every_basis_gives_the_positions_back(basis, dim):
-    m = _module()
+def test_every_basis_gives_the_positions_back(bench_script, basis, dim):
+    m = bench_script("vae_basis/basis_ab.py")
     gen = torch.Generator().manual_seed(0)
     f = torch.randn(3, 20, 262, generator=gen, dtype=torch.float64)
     g, start = m.to_basis(f, basis)
