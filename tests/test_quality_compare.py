@@ -8,8 +8,6 @@ import pytest
 from intercmdm_core.eval.commands import physics_report, physics_take
 
 
-
-
 def _standing(T, dx=0.0, speed=0.0):
     from intercmdm_core.motion.skeleton import rest_joints
     j = rest_joints()
