@@ -34,6 +34,9 @@ def test_the_jobs_cover_every_evaluation(bench_script, tmp_path):
     with pytest.raises(Exception, match="LABEL"):
         m.checkpoint_arg(str(tmp_path / "missing"))
     assert m.checkpoint_arg(f"v5={tmp_path}") == ("v5", str(tmp_path))
+    cfg = dict(m.jobs(ck, ["captions", "recon"], tmp_path, sampler={"b": ["--cfg", "3.0"]}))
+    assert cfg["b/caps_raw_0.json"][-2:] == ["--cfg", "3.0"] and "--cfg" not in cfg["a/caps_raw_0.json"]
+    assert "--cfg" not in cfg["b/recon.json"]                     # the VAE round trip does not sample
 
 
 def test_runs_through_the_cli_resumes_and_reports_failures(bench_script, tmp_path):

@@ -2,6 +2,7 @@
 
     python bench/quality/compare.py [--checkpoint [LABEL=]DIR ...] [--out out/quality] [--jobs 2]
                                     [--only physics,timelines,captions,recon,long,real] [--dry-run]
+                                    [--cfg LABEL=W] [--steps LABEL=N]
 
 Every number comes from the `intercmdm eval` commands (the one implementation; this script only runs
 them and reads their JSON), one process per evaluation, `--jobs` at a time, each on one torch thread:
@@ -51,11 +52,13 @@ def checkpoint_arg(text: str) -> tuple:
     return label, path
 
 
-def jobs(checkpoints, kinds, cmu: Path, physics_seeds=6, timeline_seeds=8, caption_seeds=4, long_seeds=3) -> list:
-    """[(output json, argv of `intercmdm ...`)] for every evaluation asked for."""
+def jobs(checkpoints, kinds, cmu: Path, physics_seeds=6, timeline_seeds=8, caption_seeds=4, long_seeds=3,
+         sampler=None) -> list:
+    """[(output json, argv of `intercmdm ...`)] for every evaluation asked for. ``sampler``: {label:
+    extra arguments of every generating evaluation} (e.g. ``["--cfg", "3.0"]``)."""
     out = []
     for label, ck in checkpoints:
-        c = ["--checkpoint", str(ck)]
+        c = ["--checkpoint", str(ck), *(sampler or {}).get(label, [])]
         if "physics" in kinds:
             for t in PHYSICS:
                 for raw in (True, False):
@@ -75,7 +78,7 @@ def jobs(checkpoints, kinds, cmu: Path, physics_seeds=6, timeline_seeds=8, capti
                                 ["eval", "captions", "--seed", str(s), *(["--no-cleanup"] if raw else []), *c]))
         if "recon" in kinds and cmu.is_dir():
             out.append((f"{label}/recon.json",
-                        ["eval", "recon", "--data", f"cmu:{cmu}", "--names", HOLDOUT, "--physics", *c]))
+                        ["eval", "recon", "--data", f"cmu:{cmu}", "--names", HOLDOUT, "--physics", "--checkpoint", str(ck)]))
         if "long" in kinds:
             for s in range(long_seeds):
                 out.append((f"{label}/long_{s}.json",
@@ -279,6 +282,10 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", action="append", type=checkpoint_arg, default=None,
                    help="[LABEL=]DIR; repeat to compare (default: the bundled demo checkpoint)")
     p.add_argument("--out", default=str(ROOT / "out" / "quality"))
+    p.add_argument("--cfg", action="append", default=[], metavar="LABEL=W",
+                   help="guidance scale for that checkpoint's takes (default: its config's); the same checkpoint "
+                   "may be given twice under two labels to compare two scales")
+    p.add_argument("--steps", action="append", default=[], metavar="LABEL=N", help="denoising steps, likewise")
     p.add_argument("--jobs", type=int, default=2, help="evaluations at a time (one torch thread each)")
     p.add_argument("--only", default=",".join(KINDS), help=f"comma-separated subset of {', '.join(KINDS)}")
     p.add_argument("--cmu", default=str(ROOT.parent / "shared" / "data" / "cmu"), help="the CMU data (recon, real)")
@@ -292,8 +299,15 @@ def main(argv=None) -> int:
     cks = a.checkpoint or [("demo", str(ROOT / "intercmdm_core" / "checkpoints" / "demo"))]
     if len({lb for lb, _ in cks}) != len(cks) or any(lb == "real" for lb, _ in cks):
         p.error("--checkpoint: every label must be distinct and not 'real' (give LABEL=DIR)")
+    sampler = {}
+    for flag, items in (("--cfg", a.cfg), ("--steps", a.steps)):
+        for item in items:
+            label, sep, value = item.partition("=")
+            if not sep or label not in dict(cks):
+                p.error(f"{flag} {item!r}: expected LABEL=VALUE for a label of --checkpoint")
+            sampler.setdefault(label, []).extend([flag, value])
     out = Path(a.out)
-    todo = jobs(cks, kinds, Path(a.cmu))
+    todo = jobs(cks, kinds, Path(a.cmu), sampler=sampler)
     if a.dry_run:
         for rel, argv_ in todo:
             print(f"{rel}: intercmdm {' '.join(argv_)}")
