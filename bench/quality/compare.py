@@ -59,18 +59,15 @@ def jobs(checkpoints, kinds, cmu: Path, physics_seeds=6, timeline_seeds=8, capti
     out = []
     for label, ck in checkpoints:
         c = ["--checkpoint", str(ck), *(sampler or {}).get(label, [])]
-        if "physics" in kinds:
-            for t in PHYSICS:
+        for kind, prefix, folder, names, seeds in (("physics", "phys", "bench/physics", PHYSICS, physics_seeds),
+                                                   ("timelines", "tl", "presets/timelines", TIMELINES, timeline_seeds)):
+            if kind not in kinds:
+                continue
+            for t in names:
                 for raw in (True, False):
-                    out.append((f"{label}/phys_{'raw' if raw else 'clean'}_{t}.json",
-                                ["eval", "physics", "--generate", "--timeline", str(ROOT / "bench/physics" / f"{t}.json"),
-                                 "--seeds", str(physics_seeds), "--seed", "0", *(["--no-cleanup"] if raw else []), *c]))
-        if "timelines" in kinds:
-            for t in TIMELINES:
-                for raw in (True, False):
-                    out.append((f"{label}/tl_{'raw' if raw else 'clean'}_{t}.json",
-                                ["eval", "physics", "--generate", "--timeline", str(ROOT / "presets/timelines" / f"{t}.json"),
-                                 "--seeds", str(timeline_seeds), "--seed", "0", *(["--no-cleanup"] if raw else []), *c]))
+                    out.append((f"{label}/{prefix}_{'raw' if raw else 'clean'}_{t}.json",
+                                ["eval", "physics", "--generate", "--timeline", str(ROOT / folder / f"{t}.json"),
+                                 "--seeds", str(seeds), "--seed", "0", *(["--no-cleanup"] if raw else []), *c]))
         if "captions" in kinds:
             for s in range(caption_seeds):
                 for raw in (True, False):
