@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Reproduces the bundled demo checkpoint v5 (intercmdm_core/checkpoints/demo) from the CMU data in
+# Reproduces the bundled demo checkpoint v6 (intercmdm_core/checkpoints/demo) from the CMU data in
 # ../shared/data/cmu (pairs, salsa, single, single_more, single_mp). See the model card.
 #
+# v6 is v5 with a new VAE and its DiT continued on the new latents (stage 4 below; V6=0 ships v5).
 # v5 is v4 with its DiT trained 600 steps more on data whose symmetric pairs carry a caption per person
 # (train.symmetric_own_captions; stage 3 below). v4 fine-tunes demo v3 (the checkpoint of commit 60af26b, made by that commit's tools/train_demo.sh
 # from v2, and so on back to v1), taken from the git history, so a clone with history reproduces it.
@@ -64,8 +65,10 @@ with tempfile.TemporaryDirectory() as tmp:
     replace_weights(tmp, donor, "vae", dst)
 PYEOF
 if [ "$DIT_STEPS" -gt 0 ]; then
+    if [ ! -f "$RUNS/v4_dit/final/model.safetensors" ]; then
     $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $RUNS/v4_vae/final --init $RUNS/v4_base --out $RUNS/v4_dit \
         --steps $DIT_STEPS "${DIT_FLAGS[@]}"
+    fi
     FINAL=$RUNS/v4_dit/final
 else
     FINAL=$RUNS/v4_base
@@ -80,11 +83,14 @@ if [ "$V5_STEPS" -gt 0 ]; then
     fi
     FINAL=$RUNS/v5_dit/final
 fi
-# 4. (off by default: V6=1 makes the fourteenth session's candidate, not shipped; model card, "Gliding
-#    feet") the whole VAE (encoder too) from v5's, with the metric joint term, the foot term and the
-#    pelvis travel term (docs/DESIGN.md "VAE"); v5's DiT continued on its latents with v5's flags; then
-#    the decoder alone on those latents with latent noise and a stronger acceleration term
-V6=${V6:-0}
+# 4. v6 (V6=0 ships v5): the whole VAE (encoder too) from v5's, with the metric joint term, the foot
+#    term and the pelvis travel term (docs/DESIGN.md "VAE"); v5's DiT continued on its latents with
+#    v5's flags; then the decoder alone on those latents with strong latent noise (0.6) and a strong
+#    acceleration term (0.3), so that it decodes the DiT's samples, which lie off the encoder's
+#    latents, smoothly (model card, "v6")
+V6=${V6:-1}
+V6_DEC_NOISE=${V6_DEC_NOISE:-0.6}
+V6_DEC_ACC=${V6_DEC_ACC:-0.3}
 V6_VAE_STEPS=${V6_VAE_STEPS:-1200}
 V6_TERMS=(--set train.vae_joint_weight=0.006 --set train.vae_foot_weight=0.03 --set train.vae_travel_weight=0.005)
 if [ "$V6" -gt 0 ]; then
@@ -100,8 +106,8 @@ if [ "$V6" -gt 0 ]; then
     if [ ! -f "$RUNS/v6_dec/final/model.safetensors" ]; then
     $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v6_dec --init $RUNS/v6_vae/final --preset demo \
         --steps $VAE_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
-        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=0.1 "${V6_TERMS[@]}" \
-        --set train.vae_decoder_only=true --set train.vae_latent_noise=0.3
+        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=$V6_DEC_ACC "${V6_TERMS[@]}" \
+        --set train.vae_decoder_only=true --set train.vae_latent_noise=$V6_DEC_NOISE
     fi
     $PY - "$RUNS/v6_dit/final" "$RUNS/v6_dec/final" "$RUNS/v6" <<'PYEOF'
 import sys
