@@ -140,11 +140,14 @@ def prefixed(module: torch.nn.Module, prefix: str) -> dict[str, torch.Tensor]:
 
 
 def model_id(folder: Path) -> str:
-    """A short identity of a checkpoint (hash of its config and weight header)."""
+    """A short identity of a checkpoint: a hash of its config and of all its weights (a hash of the
+    weights' first 64 KB gave two checkpoints that differ only in the VAE decoder the same id, and so
+    let a take made with one be extended with the other). About 50 ms for the 32 MB demo checkpoint."""
     h = hashlib.sha1()
     h.update((folder / CONFIG).read_bytes())
     with open(folder / WEIGHTS, "rb") as f:
-        h.update(f.read(1 << 16))
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
     return h.hexdigest()[:16]
 
 

@@ -44,6 +44,21 @@ def test_checkpoint_round_trip(tiny_ckpt):
     assert InterCMDMConfig.from_dict(cfg) == InterCMDMConfig.preset("tiny")
 
 
+def test_model_id_covers_every_weight(tmp_path):
+    from safetensors.torch import save_file
+    from intercmdm_core.checkpoint import model_id
+    ids = []
+    for i, last in enumerate((0.0, 1.0)):
+        d = tmp_path / f"c{i}"
+        d.mkdir()
+        (d / "config.json").write_text('{"config": {}}')
+        # a first tensor far larger than any header, and a last one that differs: a decoder fine-tune
+        save_file({"a.first": torch.zeros(100_000), "z.last": torch.full((4,), last)}, str(d / "model.safetensors"))
+        ids.append(model_id(d))
+    assert ids[0] != ids[1]
+    assert model_id(tmp_path / "c0") == ids[0]                        # stable
+
+
 def _copy(src, dst):
     dst.mkdir()
     for f in src.iterdir():
