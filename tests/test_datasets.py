@@ -294,3 +294,17 @@ def test_interx_bad_root(tmp_path):
     (tmp_path / "motions.zip").write_bytes(b"")
     with pytest.raises(ValueError, match="unzip motions.zip"):
         InterXDataset(tmp_path, "train")
+
+
+def test_pair_files_reads_both_listings(tmp_path):
+    from intercmdm_core.data.cmu import pair_files
+    (tmp_path / "pairs").mkdir()
+    (tmp_path / "pairs" / "PAIRS.tsv").write_text("trial\tdescription\tfile_A\tfile_B\n01\twalk\ta_30fps.bvh\tb_30fps.bvh\n")
+    got = pair_files(tmp_path)
+    assert got == {"pairs": [(tmp_path / "pairs" / "a_30fps.bvh", tmp_path / "pairs" / "b_30fps.bvh")], "salsa": []}
+    (tmp_path / "salsa").mkdir()
+    (tmp_path / "salsa" / "PAIRS.tsv").write_text("trial\tfile_lead\tfile_follow\n01\t60_01.bvh\t61_01.bvh\n")
+    assert pair_files(tmp_path)["salsa"] == [(tmp_path / "salsa" / "60_01.bvh", tmp_path / "salsa" / "61_01.bvh")]
+    (tmp_path / "salsa" / "PAIRS.tsv").write_text("trial\tlead\n01\t60_01.bvh\n")
+    with pytest.raises(ValueError, match="file_lead"):
+        pair_files(tmp_path)

@@ -93,3 +93,13 @@ def test_real_mocap_reference(bench_script, shared_data, tmp_path):
                       log=lambda _: None) == []
     real = m.summarize_real(tmp_path / "real")
     assert real["cmu pairs"]["joint_in_torso_share"][0] == 0.0 and real["cmu pairs"]["jitter_m_s2"][1] < 6.0
+
+
+def test_the_held_out_items_are_the_recipes():
+    """compare.py's recon and the VAE basis bench read data.cmu.DEMO_HOLDOUT; tools/train_demo.sh keeps
+    its own (bash) copy, which must name the same items."""
+    from pathlib import Path
+    from intercmdm_core.data.cmu import DEMO_HOLDOUT
+    script = (Path(__file__).resolve().parents[1] / "tools" / "train_demo.sh").read_text()
+    line = next(ln for ln in script.splitlines() if ln.startswith("HOLDOUT="))
+    assert line == f'HOLDOUT="{",".join(DEMO_HOLDOUT)}"'

@@ -1,10 +1,7 @@
 """The VAE basis experiment (`bench/vae_basis/basis_ab.py`): each basis gives the positions back exactly,
 and the ones that should not need the take's start from outside do not."""
-
 import pytest
 import torch
-
-
 
 
 @pytest.mark.parametrize("basis,dim", [("absolute", 262), ("trajectory", 262), ("hybrid", 264)])

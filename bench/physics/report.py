@@ -26,6 +26,7 @@ sys.path.insert(0, str(HERE.parents[1]))
 
 from intercmdm_core.eval.physics import physics_stats, summarize  # noqa: E402
 from intercmdm_core.eval.commands import _clean, physics_bvh_take, physics_cleaned  # noqa: E402
+from intercmdm_core.data.cmu import pair_files  # noqa: E402
 
 SHOWN = [("skating_m_s", "skating m/s", "{:.2f}"), ("floor_penetration_share", "under floor (2 cm)", "{:.1%}"),
          ("limb_length_variation", "limb variation", "{:.1%}"), ("jitter_m_s2", "jitter m/s²", "{:.1f}"),
@@ -96,7 +97,8 @@ def main() -> int:
 
     real = {}
     cmu = Path(a.cmu)
-    for group, pairs in (("cmu_pairs", _cmu_pairs(cmu)), ("salsa", _salsa_pairs(cmu))):
+    files = pair_files(cmu) if cmu.is_dir() else {"pairs": [], "salsa": []}
+    for group, pairs in (("cmu_pairs", files["pairs"]), ("salsa", files["salsa"])):
         rows = []
         for fa, fb in pairs:
             name, joints = physics_bvh_take([fa, fb])
@@ -139,19 +141,6 @@ def main() -> int:
           f"there, the take's 95th percentile {seam['take_p95_mean_joint_speed_m_s']:.2f} m/s; generate + extend "
           f"differs from one call by at most {100 * seam['max_difference_to_one_call_m']:.3f} cm.")
     return 0
-
-
-def _cmu_pairs(cmu: Path):
-    tsv = cmu / "pairs" / "PAIRS.tsv"
-    if not tsv.is_file():
-        return []
-    rows = [ln.split("\t") for ln in tsv.read_text().splitlines()[1:] if ln.strip()]
-    return [(cmu / "pairs" / r[8], cmu / "pairs" / r[9]) for r in rows]
-
-
-def _salsa_pairs(cmu: Path):
-    return [(a, a.with_name("61_" + a.name[3:])) for a in sorted((cmu / "salsa").glob("60_*.bvh"))
-            if a.with_name("61_" + a.name[3:]).is_file()]
 
 
 if __name__ == "__main__":

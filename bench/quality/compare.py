@@ -35,8 +35,11 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
-# kept out of every stage of the demo checkpoint's training (tools/train_demo.sh, the model card)
-HOLDOUT = "20_05+21_05,007_10,005_16,006_09,002_03,60_12+61_12,94_14,135_05,test_jumping_1"
+sys.path.insert(0, str(ROOT))
+
+from intercmdm_core.data.cmu import DEMO_HOLDOUT, pair_files  # noqa: E402
+from intercmdm_core.eval.physics import summarize  # noqa: E402
+
 PHYSICS = ("handshake", "pullup", "side_walk", "squats")
 TIMELINES = ("demo", "cmu_long")
 SALSA_TRIALS = ("01", "05", "10")
@@ -75,7 +78,7 @@ def jobs(checkpoints, kinds, cmu: Path, physics_seeds=6, timeline_seeds=8, capti
                                 ["eval", "captions", "--seed", str(s), *(["--no-cleanup"] if raw else []), *c]))
         if "recon" in kinds and cmu.is_dir():
             out.append((f"{label}/recon.json",
-                        ["eval", "recon", "--data", f"cmu:{cmu}", "--names", HOLDOUT, "--physics", "--checkpoint", str(ck)]))
+                        ["eval", "recon", "--data", f"cmu:{cmu}", "--names", ",".join(DEMO_HOLDOUT), "--physics", "--checkpoint", str(ck)]))
         if "long" in kinds:
             for s in range(long_seeds):
                 out.append((f"{label}/long_{s}.json",
@@ -89,17 +92,11 @@ def jobs(checkpoints, kinds, cmu: Path, physics_seeds=6, timeline_seeds=8, capti
 
 def real_pairs(cmu: Path) -> list:
     """[(name, bvh A, bvh B)]: the CMU pairs of pairs/PAIRS.tsv and three salsa trials (60 leads)."""
-    pairs = []
-    tsv = cmu / "pairs" / "PAIRS.tsv"
-    if tsv.is_file():
-        for ln in tsv.read_text().splitlines()[1:]:
-            r = ln.split("\t")
-            if len(r) > 9:
-                pairs.append((f"pair_{Path(r[8]).stem.split('_30fps')[0]}", cmu / "pairs" / r[8], cmu / "pairs" / r[9]))
-    for t in SALSA_TRIALS:
-        a, b = cmu / "salsa" / f"60_{t}.bvh", cmu / "salsa" / f"61_{t}.bvh"
-        if a.is_file() and b.is_file():
-            pairs.append((f"salsa_{t}", a, b))
+    if not cmu.is_dir():
+        return []
+    files = pair_files(cmu)
+    pairs = [(f"pair_{a.stem.split('_30fps')[0]}", a, b) for a, b in files["pairs"]]
+    pairs += [(f"salsa_{a.stem[3:]}", a, b) for a, b in files["salsa"] if a.stem[3:] in SALSA_TRIALS]
     return pairs
 
 
@@ -157,25 +154,24 @@ def _takes(folder: Path, prefix: str, names) -> list:
     return out
 
 
-def worst_mean(takes: list, key: str, larger_is_worse: bool = True):
-    """(worst, frame-weighted mean) of a statistic over takes, skipping missing values."""
-    rows = [(t[key], t["frames"]) for t in takes if t.get(key) is not None and np.isfinite(t[key])]
-    if not rows:
-        return None
-    v = np.array([r[0] for r in rows], dtype=np.float64)
-    w = np.array([r[1] for r in rows], dtype=np.float64)
-    return float(v.max() if larger_is_worse else v.min()), float((v * w).sum() / w.sum())
+def worst_mean(takes: list) -> dict:
+    """{statistic of PHYS_ROWS: (worst take, frame-weighted mean)} over takes pooled from several
+    evaluations (`eval.physics.summarize`, which `eval physics` prints for each); None where no take
+    has the statistic."""
+    s = summarize(takes)
+    return {k: None if s["worst"][k] is None else (s["worst"][k], s["mean"][k]) for k, _, _ in PHYS_ROWS}
 
 
 def _wm(x, f="{:.2f}"):
     return "–" if x is None else f"{f.format(x[0])} ({f.format(x[1])})"
 
 
-PHYS_ROWS = (("jitter_m_s2", True, "{:.1f}", "jitter m/s²"), ("skating_m_s", True, "{:.2f}", "skating m/s"),
-             ("step_share", False, "{:.2f}", "step share"), ("joint_in_torso_share", True, "{:.1%}", "joint in torso"),
-             ("floor_penetration_share", True, "{:.1%}", "under the floor"),
-             ("limb_length_variation_max", True, "{:.1%}", "limb variation"),
-             ("pelvis_gap_min_m", False, "{:.2f}", "closest pelvis gap m"))
+# (statistic, format, title); which end is worse is `eval.physics.STAT_KEYS`
+PHYS_ROWS = (("jitter_m_s2", "{:.1f}", "jitter m/s²"), ("skating_m_s", "{:.2f}", "skating m/s"),
+             ("step_share", "{:.2f}", "step share"), ("joint_in_torso_share", "{:.1%}", "joint in torso"),
+             ("floor_penetration_share", "{:.1%}", "under the floor"),
+             ("limb_length_variation_max", "{:.1%}", "limb variation"),
+             ("pelvis_gap_min_m", "{:.2f}", "closest pelvis gap m"))
 
 
 def summarize_checkpoint(folder: Path) -> dict:
@@ -184,12 +180,12 @@ def summarize_checkpoint(folder: Path) -> dict:
     for kind in ("raw", "clean"):
         takes = _takes(folder, f"phys_{kind}", PHYSICS)
         if takes:
-            res[f"physics {kind}"] = {k: worst_mean(takes, k, w) for k, w, _, _ in PHYS_ROWS}
+            res[f"physics {kind}"] = worst_mean(takes)
         for t in TIMELINES:
             d = _load(folder / f"tl_{kind}_{t}.json")
             if d is None:
                 continue
-            row = {k: worst_mean(d["takes"], k, w) for k, w, _, _ in PHYS_ROWS}
+            row = worst_mean(d["takes"])
             row["takes_with_joint_in_torso"] = (sum(1 for x in d["takes"] if (x.get("joint_in_torso_share") or 0) > 0),
                                                 len(d["takes"]))
             row["segments"] = [{"caption": s["caption"], "jitter_m_s2": (s["worst"]["jitter_m_s2"], s["mean"]["jitter_m_s2"]),
@@ -223,7 +219,7 @@ def summarize_real(folder: Path) -> dict:
         d = _load(p)
         if d:
             groups.setdefault("salsa" if p.stem.startswith("salsa") else "cmu pairs", []).extend(d["takes"])
-    return {g: {k: worst_mean(t, k, w) for k, w, _, _ in PHYS_ROWS} for g, t in groups.items()}
+    return {g: worst_mean(t) for g, t in groups.items()}
 
 
 def table(summaries: dict, real: dict) -> str:
@@ -237,7 +233,7 @@ def table(summaries: dict, real: dict) -> str:
     for block in ("physics raw", "physics clean", "demo raw", "demo clean", "cmu_long raw", "cmu_long clean"):
         if not any(block in s for s in summaries.values()):
             continue
-        for k, _, f, title in PHYS_ROWS:
+        for k, f, title in PHYS_ROWS:
             row(f"{block}: {title}, worst (mean)", [_wm(s.get(block, {}).get(k), f) for s in summaries.values()])
         if not block.startswith("physics"):
             row(f"{block}: takes with a joint in a torso",
@@ -267,9 +263,9 @@ def table(summaries: dict, real: dict) -> str:
              for s in summaries.values()])
     out = "\n".join(lines)
     if real:
-        rl = ["| real mocap | " + " | ".join(t for _, _, _, t in PHYS_ROWS) + " |", "|" + "---|" * (len(PHYS_ROWS) + 1)]
+        rl = ["| real mocap | " + " | ".join(t for _, _, t in PHYS_ROWS) + " |", "|" + "---|" * (len(PHYS_ROWS) + 1)]
         for g, st in real.items():
-            rl.append(f"| {g}, worst (mean) | " + " | ".join(_wm(st[k], f) for k, _, f, _ in PHYS_ROWS) + " |")
+            rl.append(f"| {g}, worst (mean) | " + " | ".join(_wm(st[k], f) for k, f, _ in PHYS_ROWS) + " |")
         out += "\n\n" + "\n".join(rl)
     return out
 

@@ -33,9 +33,8 @@ from intercmdm_core.config import VAEConfig  # noqa: E402
 from intercmdm_core.model.vae import TemporalVAE  # noqa: E402
 from intercmdm_core.motion.features import mirror_features  # noqa: E402
 from intercmdm_core.train import load_examples, vae_windows  # noqa: E402
+from intercmdm_core.data.cmu import DEMO_HOLDOUT as HOLDOUT  # noqa: E402
 
-HOLDOUT = ["20_05+21_05", "007_10", "005_16", "006_09", "002_03", "60_12+61_12", "94_14", "135_05",
-           "test_jumping_1"]
 TRAIN_PROBES = ["18_01+19_01", "60_10+61_10", "002_08", "007_02"]
 
 

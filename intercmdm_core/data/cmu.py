@@ -279,6 +279,25 @@ def _warn(rejected: list):
         warnings.warn(f"skipped {r['file']}: {r['reason']}", stacklevel=3)
 
 
+# the items the demo checkpoint's recipe keeps out of every stage (tools/train_demo.sh's HOLDOUT, the
+# model card's held-out numbers): pairs by their record names, single clips by their stems
+DEMO_HOLDOUT = ("20_05+21_05", "007_10", "005_16", "006_09", "002_03", "60_12+61_12", "94_14", "135_05",
+                "test_jumping_1")
+
+
+def pair_files(root) -> dict:
+    """The BVH files of every two-person take, as the two listings name them: ``{"pairs": [(file_A,
+    file_B)], "salsa": [(lead, follow)]}`` (paths; a listing that is absent gives ``[]``). For code that
+    reads the real takes file by file (`eval physics --bvh`), without loading them."""
+    r = _cmu_root(root)
+    out = {}
+    for group, cols in (("pairs", ("file_A", "file_B")), ("salsa", ("file_lead", "file_follow"))):
+        tsv = r / group / "PAIRS.tsv"
+        rows = _read_tsv(tsv, cols) if tsv.is_file() else []
+        out[group] = [(r / group / row[cols[0]], r / group / row[cols[1]]) for row in rows]
+    return out
+
+
 def load_cmu_pairs(root, with_features: bool = True) -> list:
     """The real two-person takes listed in ``<root>/pairs/PAIRS.tsv`` (``root`` = ``shared/data/cmu``
     or ``shared/data``). Each record's ``joints`` is ``[2, T, 22, 3]``, file_A first, both people in

@@ -220,5 +220,6 @@ def summarize_segments(takes: list) -> list:
     return out
 
 
-__all__ = ["physics_stats", "summarize", "segment_stats", "summarize_segments", "SEGMENT_KEYS", "skating", "step_share", "limb_length_variation", "jitter",
-           "body_overlap_depth", "joint_in_torso", "bone_lengths", "STAT_KEYS"]
+__all__ = ["physics_stats", "summarize", "segment_stats", "summarize_segments", "SEGMENT_KEYS", "skating",
+           "step_share", "limb_length_variation", "jitter", "body_overlap_depth", "joint_in_torso", "bone_lengths",
+           "STAT_KEYS"]
