@@ -363,7 +363,7 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
         vae.set_normalizer(FeatureNormalizer.fit(fit_seqs, root_relative=cfg.vae.root_relative))
     x_all, m_all = vae_windows(seqs, tc.vae_clip_frames, tc.vae_clip_stride)
     # the weights of `TemporalVAE.body_terms`, by the name of the term
-    body_weights = {k: getattr(tc, f"vae_{k}_weight") for k in ("bone", "acc", "joint", "floor", "foot", "travel")}
+    body_weights = {k: getattr(tc, f"vae_{k}_weight") for k in ("bone", "acc", "joint", "floor", "foot", "travel", "sway")}
     for name, value in [*((f"vae_{k}_weight", w) for k, w in body_weights.items()),
                         ("vae_latent_noise", tc.vae_latent_noise)]:
         if value < 0:

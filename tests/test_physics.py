@@ -97,6 +97,41 @@ def test_jitter_is_the_acceleration():
     assert PH.jitter(j[None]) == pytest.approx(a, rel=1e-6)
 
 
+def test_gaussian_smooth_keeps_straight_lines_and_damps_fast_wobble():
+    for n in (1, 2, 5, 40):                                          # shorter and longer than the kernel
+        t = np.arange(float(n))
+        line = np.stack([0.03 * t + 1.0, -t], axis=1)
+        assert np.allclose(PH.gaussian_smooth(line, 2.0, axis=0), line, atol=1e-12)
+    t = np.arange(200.0)
+    wobble = np.sin(2 * np.pi * t / 6.0)                             # 5 Hz at 30 fps: the Gaussian's gain exp(-2 pi^2 s^2 f^2)
+    gain = np.exp(-2 * np.pi ** 2 * 4.0 / 36.0)
+    mid = PH.gaussian_smooth(wobble, 2.0, axis=0)[30:-30]
+    assert mid.std() / wobble[30:-30].std() == pytest.approx(gain, rel=0.02)
+    with pytest.raises(ValueError, match="sigma"):
+        PH.gaussian_smooth(wobble, 0.0, axis=0)
+
+
+def test_pelvis_sway_is_slow_ground_acceleration_not_noise_or_a_straight_walk():
+    T = 181                                                          # 6 s: the rocking below ends where it starts
+    t = np.arange(T) / FPS
+    j = standing(T)
+    j[..., 2] += 1.2 * t[:, None]                                    # a straight walk at 1.2 m/s: no sway
+    assert PH.pelvis_sway(j[None]) == pytest.approx(0.0, abs=1e-9)
+    sway = j.copy()                                                  # the body rocks sideways, 0.05 m at 1 Hz
+    sway[..., 0] += 0.05 * np.sin(2 * np.pi * t)[:, None]
+    gain = np.exp(-2 * np.pi ** 2 * 2.0 ** 2 / 30.0 ** 2)            # the Gaussian's (2 frames) at 1 Hz: 0.92
+    expect = 0.05 * (2 * np.pi) ** 2 * 2 / np.pi * gain              # mean |a| of a sine
+    assert PH.pelvis_sway(sway[None]) == pytest.approx(expect, rel=0.03)
+    noisy = j.copy()                                                  # frame-to-frame noise: jitter sees it, sway hardly
+    noisy[:, 0, :] += np.random.default_rng(0).normal(0.0, 0.003, size=(T, 3))
+    assert PH.jitter(noisy[None, :, :1]) > 5.0 and PH.pelvis_sway(noisy[None]) < 0.1 * PH.jitter(noisy[None, :, :1])
+    up = j.copy()
+    up[..., 1] += 0.3 * np.sin(2 * np.pi * t / 2.5)[:, None]         # squatting up and down is not sway
+    assert PH.pelvis_sway(up[None]) == pytest.approx(0.0, abs=1e-9)
+    assert np.isnan(PH.pelvis_sway(j[None, :2]))
+    assert PH.physics_stats(sway)["pelvis_sway_m_s2"] == pytest.approx(PH.pelvis_sway(sway[None]))
+
+
 def test_floor_penetration_and_floating():
     j = standing(10, lift=0.0)
     j[2:6, :, 1] -= 0.05                                            # 4 of 10 frames 5 cm under the floor
@@ -278,3 +313,4 @@ def test_real_cmu_pairs_are_clean(shared_data, capsys):
     assert 1.0 < s["pelvis_gap_min_m"] < 1.4                         # PAIRS.tsv: root gap 1.20 - 1.25 m
     assert s["jitter_m_s2"] < 8.0 and s["skating_m_s"] < 0.4
     assert s["step_share"] is None                                    # squats in place: no travel
+    assert s["pelvis_sway_m_s2"] < 0.6                                # ... and hardly any sway (0.36)

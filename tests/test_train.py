@@ -191,7 +191,7 @@ def test_decoder_only_fine_tuning_keeps_the_encoder_and_its_latents(tmp_path):
     train_vae(tiny_cfg(), seqs, base, steps=12, ckpt_every=12, progress=False, mirror=False)
     cfg = tiny_cfg(vae_decoder_only=True, vae_bone_weight=0.01, vae_acc_weight=0.01, vae_joint_weight=1e-3,
                    vae_floor_weight=1e-3, vae_foot_weight=1e-3, vae_travel_weight=1e-3,
-                   vae_latent_noise=0.2)
+                   vae_sway_weight=1e-3, vae_latent_noise=0.2)
     ft = tmp_path / "ft"
     train_vae(cfg, seqs, ft, steps=10, ckpt_every=10, log_every=5, progress=False, mirror=False,
               init=str(base / "final"))
@@ -204,7 +204,9 @@ def test_decoder_only_fine_tuning_keeps_the_encoder_and_its_latents(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in enc)
     assert any(not torch.equal(a[k], b[k]) for k in dec)
     log = read_log(ft)
-    assert {"bone", "acc", "joint", "floor", "foot", "travel"} <= set(log[-1]) and log[-1]["bone"] > 0 and log[-1]["joint"] > 0
+    assert {"bone", "acc", "joint", "floor", "foot", "travel", "sway"} <= set(log[-1]) and log[-1]["bone"] > 0 and log[-1]["joint"] > 0
+    with pytest.raises(ValueError, match="vae_sway_weight"):
+        train_vae(tiny_cfg(vae_sway_weight=-1.0), seqs, tmp_path / "negs", steps=1, progress=False, mirror=False)
     with pytest.raises(ValueError, match="vae_travel_weight"):
         train_vae(tiny_cfg(vae_travel_weight=-1.0), seqs, tmp_path / "negt", steps=1, progress=False, mirror=False)
     with pytest.raises(ValueError, match="vae_foot_weight"):

@@ -537,3 +537,50 @@ def test_body_terms_travel_costs_a_pelvis_that_travels_less_than_the_data():
     wild[:, 10:, 2:66:3] += 5.0                                                # garbage in the padding
     assert float(vae.body_terms(x, wild, mask)["travel"]) == pytest.approx(64.0, rel=1e-4)
     assert float(vae.body_terms(x, wild)["travel"]) > 1000.0
+
+
+def test_body_terms_sway_costs_slow_ground_rocking_not_offsets_noise_or_height():
+    """sway: the squared error of the pelvis's ground path smoothed by a Gaussian of SWAY_SIGMA_FRAMES and
+    differenced twice (cm per frame²), over the frames whose whole stencil is real; a constant offset,
+    a constant lag of speed and a change of height cost nothing, slow rocking costs what the smoothed
+    second difference says, one-frame noise far less, and padded frames are left out."""
+    from intercmdm_core.motion.features import encode
+    from intercmdm_core.motion.skeleton import REST_OFFSETS, PARENTS
+    from intercmdm_core.model.vae import SWAY_SIGMA_FRAMES
+    from intercmdm_core.eval.physics import gaussian_smooth
+    assert SWAY_SIGMA_FRAMES == 2.0
+    vae = TemporalVAE(VAEConfig(width=16, latent_dim=8))
+    rest = np.zeros((22, 3))
+    for k in range(1, 22):
+        rest[k] = rest[PARENTS[k]] + np.asarray(REST_OFFSETS)[k]
+    rest[:, 1] -= rest[:, 1].min()
+    T = 41
+    walk = rest[None] + np.linspace(0, 2.0, T)[:, None, None] * np.array([0, 0, 1.0])
+    x = torch.as_tensor(encode(walk), dtype=torch.float32)[None]                     # [1, 40, 262]
+    assert float(vae.body_terms(x, x)["sway"]) == 0.0
+    same = x.clone()
+    same[..., 0:66:3] += 0.05                                                  # an offset in x
+    same[..., 1:66:3] += 0.1 * torch.sin(torch.arange(40.0) / 3)[None, :, None]   # and bobbing up and down
+    same[..., 2:66:3] -= 0.01 * torch.arange(40.0)[None, :, None]                 # and 1 cm/frame slower
+    assert float(vae.body_terms(x, same)["sway"]) == pytest.approx(0.0, abs=1e-4)
+    t = np.arange(40.0)
+    rock = 2.0 * np.sin(2 * np.pi * t / 20.0)                                  # cm, 1.5 Hz, sideways
+    rocked = x.clone()
+    rocked[..., 0:66:3] += torch.as_tensor(rock / 100.0, dtype=torch.float32)[None, :, None]
+    sm = gaussian_smooth(rock, SWAY_SIGMA_FRAMES, axis=0)[6:-6]                # the frames with the whole kernel
+    expect = float(np.mean((sm[2:] - 2 * sm[1:-1] + sm[:-2]) ** 2))
+    assert float(vae.body_terms(x, rocked)["sway"]) == pytest.approx(expect, rel=1e-3)
+    noisy = x.clone()                                                          # 2 cm of one-frame noise
+    noisy[..., 0:66:3] += torch.as_tensor(0.02 * (-1.0) ** t, dtype=torch.float32)[None, :, None]
+    b = vae.body_terms(x, noisy)
+    assert float(b["sway"]) < 1e-3 * float(b["acc"])
+    mask = torch.tensor([[True] * 30 + [False] * 10])
+    wild = rocked.clone()
+    wild[:, 30:, 0:66:3] += 5.0                                                # garbage in the padding
+    k = np.exp(-0.5 * (np.arange(-6, 7) / 2.0) ** 2); k /= k.sum()
+    sm30 = np.array([np.dot(k, rock[i:i + 13]) for i in range(30 - 12)])
+    expect30 = float(np.mean((sm30[2:] - 2 * sm30[1:-1] + sm30[:-2]) ** 2))
+    assert float(vae.body_terms(x, wild, mask)["sway"]) == pytest.approx(expect30, rel=1e-3)
+    assert float(vae.body_terms(x, wild)["sway"]) > 100.0
+    short = x[:, :10]                                                          # too short for the stencil: 0
+    assert float(vae.body_terms(short, short + 1.0)["sway"]) == 0.0

@@ -168,7 +168,8 @@ def _wm(x, f="{:.2f}"):
 
 # (statistic, format, title); which end is worse is `eval.physics.STAT_KEYS`
 PHYS_ROWS = (("jitter_m_s2", "{:.1f}", "jitter m/s²"), ("skating_m_s", "{:.2f}", "skating m/s"),
-             ("step_share", "{:.2f}", "step share"), ("joint_in_torso_share", "{:.1%}", "joint in torso"),
+             ("step_share", "{:.2f}", "step share"), ("pelvis_sway_m_s2", "{:.2f}", "pelvis sway m/s²"),
+             ("joint_in_torso_share", "{:.1%}", "joint in torso"),
              ("floor_penetration_share", "{:.1%}", "under the floor"),
              ("limb_length_variation_max", "{:.1%}", "limb variation"),
              ("pelvis_gap_min_m", "{:.2f}", "closest pelvis gap m"))

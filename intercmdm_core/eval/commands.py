@@ -137,7 +137,8 @@ def reconstruct(pipe, joints, features=None) -> np.ndarray:
 
 #: the statistics of `eval physics` that `eval recon --physics` compares between data and round trip
 DIAGNOSIS_KEYS = ("jitter_m_s2", "skating_m_s", "limb_length_variation", "limb_length_variation_max",
-                  "floor_penetration_share", "joint_in_torso_share", "pelvis_gap_min_m", "step_share")
+                  "floor_penetration_share", "joint_in_torso_share", "pelvis_gap_min_m", "step_share",
+                  "pelvis_sway_m_s2")
 
 
 def recon_diagnosis(ref, dec) -> dict:

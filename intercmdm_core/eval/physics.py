@@ -25,6 +25,7 @@ PENETRATION_SHARE_M = 0.02    # a frame counts as inter-penetrating when an over
 STEP_FOOT_TAU_M = 0.02        # step share: the planted foot is a soft minimum of the foot heights, this soft
 STEP_MOVING_M_S = 0.3         # ... over the frames where the pelvis moves faster than this on the ground
 STEP_MIN_FRAMES = 15          # ... and at least this many of them (else None: the take stands still)
+SWAY_SIGMA_S = 1.0 / 15.0     # pelvis sway: the ground path is smoothed by a Gaussian of this width (2 frames at 30 fps)
 BONES = tuple(range(1, NUM_JOINTS))
 
 # statistics and whether larger is worse (for the "worst" of a summary)
@@ -34,7 +35,7 @@ STAT_KEYS = {
     "limb_length_variation": True, "limb_length_variation_max": True, "jitter_m_s2": True,
     "penetration_max_m": True, "penetration_mean_m": True, "penetration_share": True,
     "joint_in_torso_share": True, "pelvis_gap_min_m": False, "pelvis_gap_median_m": False,
-    "step_share": False,
+    "step_share": False, "pelvis_sway_m_s2": True,
 }
 
 
@@ -106,6 +107,40 @@ def jitter(j: np.ndarray, fps: float = FPS) -> float:
     return float(np.linalg.norm(acc, axis=-1).mean() * fps * fps)
 
 
+def gaussian_smooth(x: np.ndarray, sigma: float, axis: int) -> np.ndarray:
+    """``x`` smoothed along ``axis`` by a normalised Gaussian of ``sigma`` samples (radius 3 sigma), same
+    shape. The ends are extended by point reflection (``2 x[0] - x[i]``; in a straight line where ``x`` is
+    too short for that), so a straight line at constant speed passes unchanged, ends included."""
+    if not sigma > 0:
+        raise ValueError(f"sigma: must be positive, got {sigma!r}")
+    r = int(np.ceil(3.0 * sigma))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    k /= k.sum()
+    x = np.moveaxis(np.asarray(x, dtype=np.float64), axis, 0)
+    n = x.shape[0]
+    if n > r:
+        left, right = 2.0 * x[:1] - x[r:0:-1], 2.0 * x[-1:] - x[-2:-r - 2:-1]
+    else:           # too short to reflect: the end steps continued in a straight line
+        i = np.arange(r, 0, -1).reshape((-1,) + (1,) * (x.ndim - 1))
+        d0, d1 = (x[1:2] - x[:1], x[-1:] - x[-2:-1]) if n > 1 else (0.0 * x[:1], 0.0 * x[:1])
+        left, right = x[:1] - i * d0, x[-1:] + i[::-1] * d1
+    pad = np.concatenate([left, x, right], axis=0)
+    out = sum(w * pad[i:i + x.shape[0]] for i, w in enumerate(k))
+    return np.moveaxis(out, 0, axis)
+
+
+def pelvis_sway(j: np.ndarray, fps: float = FPS) -> float:
+    """Mean horizontal acceleration (m/s²) of the pelvis's ground path once smoothed by a Gaussian of
+    `SWAY_SIGMA_S`: the body's slow wobble and drift, with the frame-to-frame noise that `jitter`
+    measures taken out. Real alternating squats about 0.4, the real CMU pairs 0.4-1.5, salsa 3.6-4.8.
+    NaN for fewer than 3 frames."""
+    if j.shape[1] < 3:
+        return float("nan")
+    p = gaussian_smooth(j[:, :, 0][..., [0, 2]], SWAY_SIGMA_S * fps, axis=1)      # [P, T, 2]
+    acc = p[:, 2:] - 2.0 * p[:, 1:-1] + p[:, :-2]
+    return float(np.linalg.norm(acc, axis=-1).mean() * fps * fps)
+
+
 def body_overlap_depth(j: np.ndarray) -> np.ndarray:
     """Per frame, the deepest overlap (m, >= 0) between a body capsule of one person and one of the
     other (hands excluded), ``[T]``."""
@@ -137,6 +172,7 @@ def physics_stats(joints, fps: float = FPS, floor: float = 0.0) -> dict:
         "limb_length_variation_max": var_max,
         "jitter_m_s2": jitter(j, fps),
         "step_share": step_share(j, fps),
+        "pelvis_sway_m_s2": pelvis_sway(j, fps),
         "penetration_max_m": None, "penetration_mean_m": None, "penetration_share": None,
         "joint_in_torso_share": None, "pelvis_gap_min_m": None, "pelvis_gap_median_m": None,
     }
@@ -175,8 +211,8 @@ def summarize(takes: list) -> dict:
 
 
 # the statistics reported per segment of a multi-segment take (`segment_stats`)
-SEGMENT_KEYS = ("jitter_m_s2", "skating_m_s", "step_share", "joint_in_torso_share", "pelvis_gap_min_m",
-                "pelvis_gap_median_m", "floor_penetration_share", "limb_length_variation_max")
+SEGMENT_KEYS = ("jitter_m_s2", "skating_m_s", "step_share", "pelvis_sway_m_s2", "joint_in_torso_share",
+                "pelvis_gap_min_m", "pelvis_gap_median_m", "floor_penetration_share", "limb_length_variation_max")
 
 
 def segment_stats(joints, boundaries, captions=(), fps: float = FPS, floor: float = 0.0) -> list:

@@ -46,6 +46,7 @@ __all__ = [
 LOGVAR_MIN, LOGVAR_MAX = -30.0, 20.0
 _FEET = list(FOOT_JOINTS)   # the joints of the contact features, in their order
 TRAVEL_FRAMES = 8           # the horizon of `body_terms`' pelvis travel term (0.27 s at 30 fps)
+SWAY_SIGMA_FRAMES = 2.0     # `body_terms`' sway term smooths the pelvis's ground path as `eval physics` does
 
 
 # --------------------------------------------------------------------------------------------------
@@ -290,6 +291,21 @@ class FeatureNormalizer(nn.Module):
 # --------------------------------------------------------------------------------------------------
 # VAE
 # --------------------------------------------------------------------------------------------------
+
+def _sway_error(e: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """`body_terms`' sway: for a ground-path error `e [..., T, 2]` (cm), the squared norm of the second
+    difference of `e` smoothed by a Gaussian of `SWAY_SIGMA_FRAMES` (radius 3 sigma, no padding), one
+    value per frame with the whole stencil inside, `[..., T - 2 - 2r]`; and the radius r."""
+    r = int(math.ceil(3.0 * SWAY_SIGMA_FRAMES))
+    n = e.shape[-2]
+    if n < 2 * r + 3:
+        return e.new_zeros(*e.shape[:-2], 0), r
+    k = torch.exp(-0.5 * (torch.arange(-r, r + 1, device=e.device, dtype=e.dtype) / SWAY_SIGMA_FRAMES) ** 2)
+    k = k / k.sum()
+    win = e.unfold(-2, 2 * r + 1, 1)                                    # [..., T-2r, 2, 2r+1]
+    sm = (win * k).sum(-1)                                              # [..., T-2r, 2]
+    return (sm[..., 2:, :] - 2 * sm[..., 1:-1, :] + sm[..., :-2, :]).pow(2).sum(-1), r
+
 
 def _bone_lengths(pos: torch.Tensor) -> torch.Tensor:
     """Joints `[..., 22, 3]` -> the 21 bone lengths (joint k to its parent, k = 1..21) `[..., 21]`."""
@@ -543,7 +559,7 @@ class TemporalVAE(nn.Module):
 
     def body_terms(self, x: torch.Tensor, recon: torch.Tensor, mask: torch.Tensor | None = None
                    ) -> dict[str, torch.Tensor]:
-        """Six errors of the decoded *joints* (262-d features only), in cm², from normalised `x`, `recon`
+        """Seven errors of the decoded *joints* (262-d features only), in cm², from normalised `x`, `recon`
         `[N, T, D]` (denormalised here with `self.normalizer`):
 
         - `bone`: the squared error of the 21 bone lengths (joint to parent) of every frame, averaged
@@ -567,6 +583,11 @@ class TemporalVAE(nn.Module):
           `|(p̂_{t+K} - p̂_t) - (p_{t+K} - p_t)|²` of joint 0, averaged over the real (t, t+K) pairs. An
           offset costs nothing; a body that travels less (or more) than the data does, or drifts, costs
           it. The foot term alone can be met by moving the body less; this term keeps the travel.
+        - `sway`: the squared error of the pelvis's slow ground acceleration (x, z; cm per frame²): the
+          second difference of its ground path smoothed by a Gaussian of `SWAY_SIGMA_FRAMES` (as `eval
+          physics`' `pelvis_sway_m_s2`; no padding, so only frames with the whole kernel inside count),
+          averaged over those frames. A body that rocks or wanders while the data stands, or stands
+          while the data rocks, costs it; the frame-to-frame noise that `acc` weighs hardly does.
 
         `mask` (optional, bool `[N, T]`, True = real frame) leaves padded frames out.
         """
@@ -588,21 +609,27 @@ class TemporalVAE(nn.Module):
         k = min(TRAVEL_FRAMES, x.shape[-2] - 1)
         travel = ((pr[..., k:, 0, ::2] - pr[..., :-k, 0, ::2]) - (px[..., k:, 0, ::2] - px[..., :-k, 0, ::2])
                   ).pow(2).sum(-1) if k > 0 else pr.new_zeros(*x.shape[:-2], 0)            # [..., T-k]
+        sway, r = _sway_error(e[..., 0, ::2])                                            # [..., T-2-2r]
         if mask is None:
             return {"bone": bone.mean(), "acc": acc.mean(), "joint": joint.mean(), "floor": floor.mean(),
                     "foot": foot.sum() / planted.sum().clamp_min(1.0),
-                    "travel": travel.sum() / max(1, travel.numel())}
+                    "travel": travel.sum() / max(1, travel.numel()),
+                    "sway": sway.sum() / max(1, sway.numel())}
         m = mask.to(device=x.device, dtype=torch.bool)
         m3 = (m[..., 2:] & m[..., 1:-1] & m[..., :-2]).to(acc.dtype)
         m2 = (m[..., 1:] & m[..., :-1]).to(foot.dtype)[..., None]
         mf = m.to(bone.dtype)
         mk = (m[..., k:] & m[..., :-k]).to(travel.dtype) if k > 0 else travel
+        w = 2 * r + 3                                   # the frames that one sway value reaches
+        ms = (m.to(torch.float32).unfold(-1, w, 1).amin(-1) > 0).to(sway.dtype) if m.shape[-1] >= w \
+            else sway.new_zeros(*m.shape[:-1], 0)
         return {"bone": (bone * mf).sum() / mf.sum().clamp_min(1.0),
                 "acc": (acc * m3).sum() / m3.sum().clamp_min(1.0),
                 "joint": (joint * mf).sum() / mf.sum().clamp_min(1.0),
                 "floor": (floor * mf).sum() / mf.sum().clamp_min(1.0),
                 "foot": (foot * m2).sum() / (planted * m2).sum().clamp_min(1.0),
-                "travel": (travel * mk).sum() / mk.sum().clamp_min(1.0)}
+                "travel": (travel * mk).sum() / mk.sum().clamp_min(1.0),
+                "sway": (sway * ms).sum() / ms.sum().clamp_min(1.0)}
 
     def loss(self, x, recon, mu, logvar, mask=None, rec_weight: float = 1.0) -> torch.Tensor:
         """Scalar `rec_weight * MSE + kl_weight * KL` (see `loss_terms`)."""
