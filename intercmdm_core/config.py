@@ -158,11 +158,14 @@ class TrainConfig:
     # clean latents the DiT's prediction implies are decoded, and a joint may come no closer to the
     # other's torso joints than it does in the decoded truth (nor than 0.10 m). 0: the paper's loss.
     intrusion_weight: float = 0.0
-    intrusion_max_level: float = 1.0  # both terms weigh (1 - t / this)^2 per block, 0 above this noise level
+    intrusion_max_level: float = 1.0  # the decoded terms weigh (1 - t / this)^2 per block, 0 above this noise level
     # DiT: weight of the pair-distance term (train.pair_distance_term): InterGen's joint-distance map, two-sided,
     # over the joint pairs of the two people closer than `distance_far` metres in the truth. 0: off.
     distance_weight: float = 0.0
     distance_far: float = 1.0
+    # DiT: weight of the sway term (train.pelvis_sway_term): the squared error of each person's slow pelvis
+    # ground acceleration on the decoded prediction, with the intrusion term's noise weighting. 0: off.
+    sway_weight: float = 0.0
     # DiT: put every training crop with person 2 on person 1's left at its first frame (the mirror image
     # where it is not; train.side_canonical), so that a take's first block need not choose a side
     canonical_side: bool = False

@@ -37,7 +37,7 @@ from .config import FRAMES_PER_LATENT, InterCMDMConfig
 from .model.dit import DSCausalDiT
 from .motion.features import POS, facing_direction, mirror_features, turn_features
 from .sampling.flow import blockwise_fm_loss
-from .model.vae import FeatureNormalizer, TemporalVAE
+from .model.vae import FeatureNormalizer, TemporalVAE, sway_error
 from .motion.bodies import TORSO_JOINTS, TORSO_NEAR_M
 
 # ----------------------------------------------------------------------------- config overrides
@@ -608,6 +608,25 @@ def pair_distance_term(vae: TemporalVAE, info: dict, scale: float, block_size: i
     return (err.sum((-1, -2)) * w).sum() / (near.sum((-1, -2)) * w).sum().clamp_min(1e-6)
 
 
+def pelvis_sway_term(vae: TemporalVAE, info: dict, scale: float, block_size: int,
+                     token_mask: torch.Tensor | None = None, max_level: float = 1.0,
+                     decoded: tuple | None = None) -> torch.Tensor:
+    """The sway term of a training step (`train.sway_weight`), in (cm per frame²)².
+
+    On the joints of `decode_implied`: each person's pelvis ground-path error (prediction minus truth,
+    x and z of joint 0) through `model.vae.sway_error` (smoothed by a Gaussian of `SWAY_SIGMA_FRAMES`,
+    differenced twice: `eval physics`' `pelvis_sway_m_s2` as an error), averaged over both people and
+    the stencils, each weighted by the smallest frame weight of `torso_intrusion` inside it (so padded
+    frames and noisy blocks count for nothing). A DiT whose bodies rock or wander on the ground where
+    the data stands pays it."""
+    jh, jr, lv = decoded if decoded is not None else decode_implied(vae, info, scale, block_size)
+    err, r = sway_error(100.0 * (jh[..., 0, ::2] - jr[..., 0, ::2]))                 # [b, 2, F - 2 - 2r]
+    if err.shape[-1] == 0:
+        return jh.new_zeros(())
+    w = _frame_weights(lv, max_level, token_mask).unfold(-1, 2 * r + 3, 1).amin(-1)   # [b, F - 2 - 2r]
+    return (err * w[:, None]).sum() / (2.0 * w.sum()).clamp_min(1e-6)
+
+
 def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example], out: Path, *, steps: int,
               device: str = "cpu", seed: int = 0, resume: bool = False, ckpt_every: int = 500,
               log_every: int = 10, progress: bool = True, yaws: int = 1, mirror: bool = False,
@@ -634,6 +653,8 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         raise ValueError(f"train.intrusion_weight must not be negative, got {tc.intrusion_weight}")
     if not 0 < tc.intrusion_max_level <= 1:
         raise ValueError(f"train.intrusion_max_level must be in (0, 1], got {tc.intrusion_max_level}")
+    if tc.sway_weight < 0:
+        raise ValueError(f"train.sway_weight must not be negative, got {tc.sway_weight}")
     if tc.distance_weight < 0:
         raise ValueError(f"train.distance_weight must not be negative, got {tc.distance_weight}")
     if not tc.distance_far > 0:
@@ -704,8 +725,8 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
                                                  z0_swapped=None if lat_swapped is None else lat_swapped[idx].to(device))
         n_all = dd.all_sum(count.detach())
         loss = total * dd.world / n_all
-        intrusion = distance = None
-        if tc.intrusion_weight > 0 or tc.distance_weight > 0:
+        intrusion = distance = sway = None
+        if tc.intrusion_weight > 0 or tc.distance_weight > 0 or tc.sway_weight > 0:
             decoded = decode_implied(vae, info, scale, cfg.dit.block_size)
             if tc.intrusion_weight > 0:
                 intrusion = torso_intrusion(vae, info, scale, cfg.dit.block_size, tmask[idx].to(device),
@@ -716,6 +737,10 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
                                               far=tc.distance_far, max_level=tc.intrusion_max_level,
                                               decoded=decoded)
                 loss = loss + tc.distance_weight * distance
+            if tc.sway_weight > 0:
+                sway = pelvis_sway_term(vae, info, scale, cfg.dit.block_size, tmask[idx].to(device),
+                                        max_level=tc.intrusion_max_level, decoded=decoded)
+                loss = loss + tc.sway_weight * sway
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(dit.parameters(), tc.grad_clip)
@@ -727,6 +752,8 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
             last["intrusion"] = float(intrusion.detach())
         if distance is not None:
             last["distance"] = float(distance.detach())
+        if sway is not None:
+            last["sway"] = float(sway.detach())
         bar.set_postfix(loss=f"{mean:.4f}")
         bar.update(1)
         if step % log_every == 0 or step == steps:

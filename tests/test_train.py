@@ -310,6 +310,43 @@ def test_pair_distance_term_is_two_sided_and_counts_only_close_pairs():
     assert term(_bodies(0.5), truth, mask=torch.zeros(1, 3, dtype=torch.bool))[0].item() == 0.0
 
 
+def test_pelvis_sway_term_costs_slow_rocking_of_the_prediction_only():
+    """The DiT's sway term: `model.vae.sway_error` of each person's decoded pelvis path (prediction minus
+    truth, cm), averaged over people and stencils weighted by their smallest frame weight; the truth
+    and a still offset cost nothing, rocking costs its smoothed second difference, the gradient
+    reaches the prediction, and padded frames leave the stencils that reach them out."""
+    from intercmdm_core.model.vae import sway_error
+    from intercmdm_core.train import decode_implied, pelvis_sway_term
+    vae = _PositionsVAE()
+    T = 12                                                   # latent steps: 48 frames
+    truth = _bodies(1.0, t_latents=T)
+
+    def term(z_hat, mask=None, level=0.5):
+        pred = torch.zeros_like(z_hat, requires_grad=True)
+        info = {"z0": truth, "zt": z_hat, "pred": pred, "levels_used": torch.full((1, T // 3), level, dtype=z_hat.dtype)}
+        return pelvis_sway_term(vae, info, 1.0, 3, mask), info
+    assert term(truth.clone())[0].item() == 0.0
+    still = truth.clone()
+    still[..., 0:66:3] += 0.3                                 # both bodies 30 cm off, standing still
+    assert term(still)[0].item() == pytest.approx(0.0, abs=1e-9)
+    rock = truth.clone()                                      # person 1 rocks sideways, 5 cm, one latent step at a time
+    wave = 0.05 * torch.sin(torch.arange(T, dtype=torch.float64) * 2 * torch.pi / 6)
+    rock[:, 0, :, 0:66:3] += wave[:, None]
+    val, info = term(rock)
+    e = torch.zeros(1, 2, 4 * T, 2, dtype=torch.float64)
+    e[0, 0, :, 0] = 100 * wave.repeat_interleave(4)
+    ref, _ = sway_error(e)
+    assert val.item() == pytest.approx(ref.mean().item(), rel=1e-9)             # a weighted mean over both people
+    val.backward()
+    assert info["pred"].grad.abs().sum() > 0
+    dec = decode_implied(vae, info, 1.0, 3)
+    assert torch.equal(pelvis_sway_term(vae, info, 1.0, 3, decoded=dec), pelvis_sway_term(vae, info, 1.0, 3))
+    assert term(rock, mask=torch.zeros(1, T, dtype=torch.bool))[0].item() == 0.0
+    half = torch.tensor([[True] * 6 + [False] * 6])           # the first 24 frames real: 10 stencils of 15 frames
+    assert term(rock, mask=half)[0].item() == pytest.approx(ref[..., :10].mean().item(), rel=1e-9)
+    assert term(rock, level=1.0)[0].item() == 0.0             # pure noise: no weight
+
+
 def _pair_crop(side):
     """Features [2, 12, 262] of two T-posed bodies facing +Z, person 2 `side` metres to person 1's left."""
     from intercmdm_core.motion.skeleton import REST_OFFSETS, PARENTS
@@ -355,7 +392,12 @@ def test_dit_training_with_the_intrusion_term(tmp_path):
               steps=2, log_every=1, progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))
     dlog = read_log(dist_out)
     assert all("distance" in r and np.isfinite(r["distance"]) and "intrusion" not in r for r in dlog)
-    for bad, match in (({"distance_weight": -1.0}, "distance_weight"), ({"distance_far": 0.0}, "distance_far")):
+    sway_out = tmp_path / "dit_sway"
+    train_dit(tiny_cfg(sway_weight=0.1), str(vae_out / "final"), exs, sway_out,
+              steps=2, log_every=1, progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))
+    assert all("sway" in r and np.isfinite(r["sway"]) and "intrusion" not in r for r in read_log(sway_out))
+    for bad, match in (({"distance_weight": -1.0}, "distance_weight"), ({"distance_far": 0.0}, "distance_far"),
+                       ({"sway_weight": -1.0}, "sway_weight")):
         with pytest.raises(ValueError, match=match):
             train_dit(tiny_cfg(**bad), str(vae_out / "final"), exs, tmp_path / "bad2", steps=1,
                       progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))

@@ -40,7 +40,7 @@ from ..motion.skeleton import FOOT_JOINTS, PARENTS
 
 __all__ = [
     "CausalConv1d", "CausalResDown", "CausalResUp", "CausalStack", "TemporalVAE",
-    "StreamingDecoder", "StreamingEncoder", "FeatureNormalizer", "pad_to_multiple", "kl_divergence",
+    "StreamingDecoder", "StreamingEncoder", "FeatureNormalizer", "pad_to_multiple", "kl_divergence", "sway_error",
 ]
 
 LOGVAR_MIN, LOGVAR_MAX = -30.0, 20.0
@@ -292,7 +292,7 @@ class FeatureNormalizer(nn.Module):
 # VAE
 # --------------------------------------------------------------------------------------------------
 
-def _sway_error(e: torch.Tensor) -> tuple[torch.Tensor, int]:
+def sway_error(e: torch.Tensor) -> tuple[torch.Tensor, int]:
     """`body_terms`' sway: for a ground-path error `e [..., T, 2]` (cm), the squared norm of the second
     difference of `e` smoothed by a Gaussian of `SWAY_SIGMA_FRAMES` (radius 3 sigma, no padding), one
     value per frame with the whole stencil inside, `[..., T - 2 - 2r]`; and the radius r."""
@@ -609,7 +609,7 @@ class TemporalVAE(nn.Module):
         k = min(TRAVEL_FRAMES, x.shape[-2] - 1)
         travel = ((pr[..., k:, 0, ::2] - pr[..., :-k, 0, ::2]) - (px[..., k:, 0, ::2] - px[..., :-k, 0, ::2])
                   ).pow(2).sum(-1) if k > 0 else pr.new_zeros(*x.shape[:-2], 0)            # [..., T-k]
-        sway, r = _sway_error(e[..., 0, ::2])                                            # [..., T-2-2r]
+        sway, r = sway_error(e[..., 0, ::2])                                            # [..., T-2-2r]
         if mask is None:
             return {"bone": bone.mean(), "acc": acc.mean(), "joint": joint.mean(), "floor": floor.mean(),
                     "foot": foot.sum() / planted.sum().clamp_min(1.0),
