@@ -545,14 +545,12 @@ def test_body_terms_sway_costs_slow_ground_rocking_not_offsets_noise_or_height()
     a constant lag of speed and a change of height cost nothing, slow rocking costs what the smoothed
     second difference says, one-frame noise far less, and padded frames are left out."""
     from intercmdm_core.motion.features import encode
-    from intercmdm_core.motion.skeleton import REST_OFFSETS, PARENTS
+    from intercmdm_core.motion.skeleton import rest_joints
     from intercmdm_core.model.vae import SWAY_SIGMA_FRAMES
     from intercmdm_core.eval.physics import gaussian_smooth
     assert SWAY_SIGMA_FRAMES == 2.0
     vae = TemporalVAE(VAEConfig(width=16, latent_dim=8))
-    rest = np.zeros((22, 3))
-    for k in range(1, 22):
-        rest[k] = rest[PARENTS[k]] + np.asarray(REST_OFFSETS)[k]
+    rest = rest_joints()
     rest[:, 1] -= rest[:, 1].min()
     T = 41
     walk = rest[None] + np.linspace(0, 2.0, T)[:, None, None] * np.array([0, 0, 1.0])
