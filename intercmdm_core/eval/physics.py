@@ -132,7 +132,7 @@ def gaussian_smooth(x: np.ndarray, sigma: float, axis: int) -> np.ndarray:
 def pelvis_sway(j: np.ndarray, fps: float = FPS) -> float:
     """Mean horizontal acceleration (m/s²) of the pelvis's ground path once smoothed by a Gaussian of
     `SWAY_SIGMA_S`: the body's slow wobble and drift, with the frame-to-frame noise that `jitter`
-    measures taken out. Real alternating squats about 0.4, the real CMU pairs 0.4-1.5, salsa 3.6-4.8.
+    measures taken out. Real (`--bvh`): the CMU pairs 0.36 (alternating squats) to 1.11, salsa 4.2-4.7.
     NaN for fewer than 3 frames."""
     if j.shape[1] < 3:
         return float("nan")
