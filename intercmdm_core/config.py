@@ -163,6 +163,9 @@ class TrainConfig:
     # over the joint pairs of the two people closer than `distance_far` metres in the truth. 0: off.
     distance_weight: float = 0.0
     distance_far: float = 1.0
+    # DiT: how much the real two-person takes ("pairs": the CMU pairs) weigh in a real batch against each
+    # other source (salsa), which weighs 1 whatever its length; 1: every source the same
+    pairs_weight: float = 1.0
     # DiT: weight of the sway term (train.pelvis_sway_term): the squared error of each person's slow pelvis
     # ground acceleration on the decoded prediction, with the intrusion term's noise weighting. 0: off.
     sway_weight: float = 0.0

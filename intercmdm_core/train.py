@@ -627,6 +627,15 @@ def pelvis_sway_term(vae: TemporalVAE, info: dict, scale: float, block_size: int
     return (err * w[:, None]).sum() / (2.0 * w.sum()).clamp_min(1e-6)
 
 
+def source_weights(sources: list, pairs_weight: float = 1.0) -> torch.Tensor:
+    """Sampling weights of the real pool's examples, one per entry of `sources` (each example's data
+    source, `Example.group`): every source weighs the same in all, whatever its length (salsa's 13 trials
+    against the 5 CMU pairs), and the source "pairs" `pairs_weight` times as much (`train.pairs_weight`).
+    Float64, summing to the sum of the sources' weights."""
+    counts = {g: sources.count(g) for g in set(sources)}
+    return torch.tensor([(pairs_weight if g == "pairs" else 1.0) / counts[g] for g in sources], dtype=torch.float64)
+
+
 def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example], out: Path, *, steps: int,
               device: str = "cpu", seed: int = 0, resume: bool = False, ckpt_every: int = 500,
               log_every: int = 10, progress: bool = True, yaws: int = 1, mirror: bool = False,
@@ -653,6 +662,8 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         raise ValueError(f"train.intrusion_weight must not be negative, got {tc.intrusion_weight}")
     if not 0 < tc.intrusion_max_level <= 1:
         raise ValueError(f"train.intrusion_max_level must be in (0, 1], got {tc.intrusion_max_level}")
+    if not tc.pairs_weight > 0:
+        raise ValueError(f"train.pairs_weight must be positive, got {tc.pairs_weight}")
     if tc.sway_weight < 0:
         raise ValueError(f"train.sway_weight must not be negative, got {tc.sway_weight}")
     if tc.distance_weight < 0:
@@ -675,10 +686,9 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
     ordered = torch.tensor([ex.leader == 1 for ex in meta])
     groups = {"real": torch.tensor([i for i, k in enumerate(kinds) if k is None], dtype=torch.long),
               "independent": torch.tensor([i for i, k in enumerate(kinds) if k == "independent"], dtype=torch.long)}
-    # every data source of the real pool weighs the same, whatever its length ("pairs" vs "salsa")
     sources = [meta[int(i)].group for i in groups["real"]]
     counts = {g: sources.count(g) for g in set(sources)}
-    real_weights = torch.tensor([1.0 / counts[g] for g in sources], dtype=torch.float64)
+    real_weights = source_weights(sources, tc.pairs_weight)
     if independent_fraction is None:
         independent_fraction = len(groups["independent"]) / max(1, len(kinds))
     dit = DSCausalDiT(cfg.dit)

@@ -347,6 +347,17 @@ def test_pelvis_sway_term_costs_slow_rocking_of_the_prediction_only():
     assert term(rock, level=1.0)[0].item() == 0.0             # pure noise: no weight
 
 
+def test_source_weights_balance_sources_and_weigh_the_pairs():
+    from intercmdm_core.train import source_weights
+    src = ["pairs"] * 5 + ["salsa"] * 20
+    w = source_weights(src)
+    assert w[:5].sum().item() == pytest.approx(1.0) and w[5:].sum().item() == pytest.approx(1.0)
+    assert torch.all(w[:5] == w[0]) and torch.all(w[5:] == w[5])
+    w3 = source_weights(src, 3.0)                       # three real batches of four from the pairs
+    assert w3[:5].sum().item() / w3.sum().item() == pytest.approx(0.75)
+    assert source_weights(["salsa"] * 4, 3.0).sum().item() == pytest.approx(1.0)
+
+
 def _pair_crop(side):
     """Features [2, 12, 262] of two T-posed bodies facing +Z, person 2 `side` metres to person 1's left."""
     from intercmdm_core.motion.skeleton import REST_OFFSETS, PARENTS
@@ -397,7 +408,7 @@ def test_dit_training_with_the_intrusion_term(tmp_path):
               steps=2, log_every=1, progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))
     assert all("sway" in r and np.isfinite(r["sway"]) and "intrusion" not in r for r in read_log(sway_out))
     for bad, match in (({"distance_weight": -1.0}, "distance_weight"), ({"distance_far": 0.0}, "distance_far"),
-                       ({"sway_weight": -1.0}, "sway_weight")):
+                       ({"sway_weight": -1.0}, "sway_weight"), ({"pairs_weight": 0.0}, "pairs_weight")):
         with pytest.raises(ValueError, match=match):
             train_dit(tiny_cfg(**bad), str(vae_out / "final"), exs, tmp_path / "bad2", steps=1,
                       progress=False, text_encoder=RandomTextEncoder(16, 12, seed=0))
