@@ -857,7 +857,8 @@ def physics_report(takes: list) -> dict:
     return {"takes": takes, "summary": summary}
 
 
-@_sub("physics", "foot skating, floor, floating, limb lengths, jitter, inter-person penetration, pelvis gap")
+@_sub("physics", "foot skating, floor, floating, limb lengths, jitter, step share, pelvis sway, "
+              "inter-person penetration, pelvis gap")
 def cmd_physics(argv):
     p = argparse.ArgumentParser(prog="intercmdm eval physics",
                                 description="Physical plausibility statistics of motion (docs/EVALUATION.md).")
