@@ -687,7 +687,6 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
     groups = {"real": torch.tensor([i for i, k in enumerate(kinds) if k is None], dtype=torch.long),
               "independent": torch.tensor([i for i, k in enumerate(kinds) if k == "independent"], dtype=torch.long)}
     sources = [meta[int(i)].group for i in groups["real"]]
-    counts = {g: sources.count(g) for g in set(sources)}
     real_weights = source_weights(sources, tc.pairs_weight)
     if independent_fraction is None:
         independent_fraction = len(groups["independent"]) / max(1, len(kinds))
@@ -711,7 +710,7 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         if use_indep:
             pool = groups["independent"]
             gidx = pool[torch.randint(0, len(pool), (batch,), generator=gen)]
-        elif len(counts) > 1:
+        elif len(set(sources)) > 1:
             gidx = groups["real"][torch.multinomial(real_weights, batch, replacement=True, generator=gen)]
         else:
             pool = groups["real"]

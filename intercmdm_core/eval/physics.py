@@ -26,6 +26,7 @@ STEP_FOOT_TAU_M = 0.02        # step share: the planted foot is a soft minimum o
 STEP_MOVING_M_S = 0.3         # ... over the frames where the pelvis moves faster than this on the ground
 STEP_MIN_FRAMES = 15          # ... and at least this many of them (else None: the take stands still)
 SWAY_SIGMA_S = 1.0 / 15.0     # pelvis sway: the ground path is smoothed by a Gaussian of this width (2 frames at 30 fps)
+SWAY_SIGMA_FRAMES = SWAY_SIGMA_S * FPS
 BONES = tuple(range(1, NUM_JOINTS))
 
 # statistics and whether larger is worse (for the "worst" of a summary)
@@ -107,15 +108,22 @@ def jitter(j: np.ndarray, fps: float = FPS) -> float:
     return float(np.linalg.norm(acc, axis=-1).mean() * fps * fps)
 
 
-def gaussian_smooth(x: np.ndarray, sigma: float, axis: int) -> np.ndarray:
-    """``x`` smoothed along ``axis`` by a normalised Gaussian of ``sigma`` samples (radius 3 sigma), same
-    shape. The ends are extended by point reflection (``2 x[0] - x[i]``; in a straight line where ``x`` is
-    too short for that), so a straight line at constant speed passes unchanged, ends included."""
+def gaussian_kernel(sigma: float) -> np.ndarray:
+    """The normalised Gaussian of ``sigma`` samples, radius ``ceil(3 sigma)``: ``[2 r + 1]`` weights summing
+    to 1. The one kernel of the pelvis sway, here (`gaussian_smooth`) and in the VAE's sway term."""
     if not sigma > 0:
         raise ValueError(f"sigma: must be positive, got {sigma!r}")
     r = int(np.ceil(3.0 * sigma))
     k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
-    k /= k.sum()
+    return k / k.sum()
+
+
+def gaussian_smooth(x: np.ndarray, sigma: float, axis: int) -> np.ndarray:
+    """``x`` smoothed along ``axis`` by `gaussian_kernel` (``sigma`` samples, radius 3 sigma), same
+    shape. The ends are extended by point reflection (``2 x[0] - x[i]``; in a straight line where ``x`` is
+    too short for that), so a straight line at constant speed passes unchanged, ends included."""
+    k = gaussian_kernel(sigma)
+    r = len(k) // 2
     x = np.moveaxis(np.asarray(x, dtype=np.float64), axis, 0)
     n = x.shape[0]
     if n > r:
@@ -258,4 +266,4 @@ def summarize_segments(takes: list) -> list:
 
 __all__ = ["physics_stats", "summarize", "segment_stats", "summarize_segments", "SEGMENT_KEYS", "skating",
            "step_share", "limb_length_variation", "jitter", "body_overlap_depth", "joint_in_torso", "bone_lengths",
-           "STAT_KEYS"]
+           "STAT_KEYS", "pelvis_sway", "gaussian_kernel", "gaussian_smooth"]

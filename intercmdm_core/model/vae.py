@@ -35,6 +35,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import FRAMES_PER_LATENT, VAEConfig
+# `body_terms`' sway term smooths the pelvis's ground path with `eval physics`' own kernel and width
+from ..eval.physics import SWAY_SIGMA_FRAMES, gaussian_kernel
 from ..motion.features import CONTACT
 from ..motion.skeleton import FOOT_JOINTS, PARENTS
 
@@ -46,7 +48,6 @@ __all__ = [
 LOGVAR_MIN, LOGVAR_MAX = -30.0, 20.0
 _FEET = list(FOOT_JOINTS)   # the joints of the contact features, in their order
 TRAVEL_FRAMES = 8           # the horizon of `body_terms`' pelvis travel term (0.27 s at 30 fps)
-SWAY_SIGMA_FRAMES = 2.0     # `body_terms`' sway term smooths the pelvis's ground path as `eval physics` does
 
 
 # --------------------------------------------------------------------------------------------------
@@ -296,12 +297,10 @@ def sway_error(e: torch.Tensor) -> tuple[torch.Tensor, int]:
     """`body_terms`' sway: for a ground-path error `e [..., T, 2]` (cm), the squared norm of the second
     difference of `e` smoothed by a Gaussian of `SWAY_SIGMA_FRAMES` (radius 3 sigma, no padding), one
     value per frame with the whole stencil inside, `[..., T - 2 - 2r]`; and the radius r."""
-    r = int(math.ceil(3.0 * SWAY_SIGMA_FRAMES))
-    n = e.shape[-2]
-    if n < 2 * r + 3:
+    k = torch.as_tensor(gaussian_kernel(SWAY_SIGMA_FRAMES), device=e.device, dtype=e.dtype)
+    r = len(k) // 2
+    if e.shape[-2] < 2 * r + 3:
         return e.new_zeros(*e.shape[:-2], 0), r
-    k = torch.exp(-0.5 * (torch.arange(-r, r + 1, device=e.device, dtype=e.dtype) / SWAY_SIGMA_FRAMES) ** 2)
-    k = k / k.sum()
     win = e.unfold(-2, 2 * r + 1, 1)                                    # [..., T-2r, 2, 2r+1]
     sm = (win * k).sum(-1)                                              # [..., T-2r, 2]
     return (sm[..., 2:, :] - 2 * sm[..., 1:-1, :] + sm[..., :-2, :]).pow(2).sum(-1), r
