@@ -815,6 +815,14 @@ def _common(p: argparse.ArgumentParser):
     p.add_argument("--smplx-model", default=None, help="SMPL-X model folder (Inter-X)")
 
 
+def _run_summary(out: Path, steps: int, stop_after: int | None, last: dict) -> dict:
+    """The JSON line a training command prints at its end: the final checkpoint, or, for a run stopped
+    early with --stop-after, the step it stopped at and `<out>/last` (no final/ is written then)."""
+    if stop_after is not None and stop_after < steps:
+        return {"stopped_at": stop_after, "last": str(out / "last"), "steps": steps, **last}
+    return {"final": str(out / "final"), "steps": steps, **last}
+
+
 def _steps_from_epochs(n_items: int, batch: int, epochs: int) -> int:
     return max(1, math.ceil(n_items / batch) * epochs)
 
@@ -837,7 +845,7 @@ def cmd_train_vae(argv):
     last = train_vae(cfg, seqs, Path(a.out), steps=steps, device=resolve_device(a.device), seed=a.seed,
                      resume=a.resume, ckpt_every=a.ckpt_every, log_every=a.log_every, init=a.init,
                      stop_after=a.stop_after)
-    print(json.dumps({"final": str(Path(a.out) / "final"), "steps": steps, **last}))
+    print(json.dumps(_run_summary(Path(a.out), steps, a.stop_after, last)))
     return 0
 
 
@@ -869,5 +877,5 @@ def cmd_train_dit(argv):
                      resume=a.resume, ckpt_every=a.ckpt_every, log_every=a.log_every, yaws=a.yaws,
                      mirror=a.mirror, independent_fraction=a.independent_fraction, init=a.init,
                      stop_after=a.stop_after)
-    print(json.dumps({"final": str(Path(a.out) / "final"), "steps": steps, **last}))
+    print(json.dumps(_run_summary(Path(a.out), steps, a.stop_after, last)))
     return 0

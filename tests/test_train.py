@@ -463,3 +463,13 @@ def test_load_examples_adds_side_walk_pairs(monkeypatch):
         assert e.name in ("walk2:w1+w2", "walk2:w2+w1") and e.group == "pairs" and e.forced_kind is None
         assert e.caption in cmu.PAIR_CAPTIONS["synchronized walk"][0]
         assert e.caption1 == e.caption2 and e.caption1 in cmu.PAIR_CAPTIONS["synchronized walk"][1]
+
+
+def test_run_summary_names_final_only_when_the_run_reached_it(tmp_path):
+    from intercmdm_core.train import _run_summary
+    done = _run_summary(tmp_path, 100, None, {"loss": 0.5})
+    assert done == {"final": str(tmp_path / "final"), "steps": 100, "loss": 0.5}
+    assert _run_summary(tmp_path, 100, 100, {})["final"] == str(tmp_path / "final")
+    early = _run_summary(tmp_path, 100, 60, {"loss": 0.5})
+    assert "final" not in early
+    assert early["stopped_at"] == 60 and early["last"] == str(tmp_path / "last")
