@@ -24,12 +24,14 @@ def test_the_jobs_cover_every_evaluation(bench_script, tmp_path):
     todo = m.jobs(ck, m.KINDS, tmp_path / "no_cmu")
     names = [rel for rel, _ in todo]
     assert len(names) == len(set(names))
-    per = 2 * len(m.PHYSICS) + 2 * len(m.TIMELINES) + 2 * 4 + 3          # no recon without the data
+    per = 2 * len(m.PHYSICS) + 2 * len(m.TIMELINES) + 2 * 12 + 3         # no recon without the data
     assert len(todo) == 2 * per and not any("recon" in n or n.startswith("real/") for n in names)
     raw = dict(todo)["a/phys_raw_squats.json"]
     assert raw[:3] == ["eval", "physics", "--generate"] and "--no-cleanup" in raw and raw[-2:] == ["--checkpoint", str(tmp_path)]
     assert "--no-cleanup" not in dict(todo)["b/tl_clean_demo.json"]
-    assert dict(todo)["a/caps_raw_3.json"][:4] == ["eval", "captions", "--seed", "3"]
+    assert dict(todo)["a/caps_raw_11.json"][:4] == ["eval", "captions", "--seed", "11"]
+    assert [r for r, _ in m.jobs(ck[:1], ["captions"], tmp_path, caption_seeds=1)] == ["a/caps_raw_0.json",
+                                                                                       "a/caps_clean_0.json"]
     assert [r for r, _ in m.jobs(ck[:1], ["long"], tmp_path)] == ["a/long_0.json", "a/long_1.json", "a/long_2.json"]
     with pytest.raises(Exception, match="LABEL"):
         m.checkpoint_arg(str(tmp_path / "missing"))

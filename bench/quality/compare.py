@@ -2,7 +2,7 @@
 
     python bench/quality/compare.py [--checkpoint [LABEL=]DIR ...] [--out out/quality] [--jobs 2]
                                     [--only physics,timelines,captions,recon,long,real] [--dry-run]
-                                    [--cfg LABEL=W] [--steps LABEL=N]
+                                    [--cfg LABEL=W] [--steps LABEL=N] [--caption-seeds 12]
 
 Every number comes from the `intercmdm eval` commands (the one implementation; this script only runs
 them and reads their JSON), one process per evaluation, `--jobs` at a time, each on one torch thread:
@@ -11,7 +11,7 @@ them and reads their JSON), one process per evaluation, `--jobs` at a time, each
   (`--no-cleanup`) and cleaned;
 - `timelines`: the same on presets/timelines/demo.json and cmu_long.json, seeds 0-7, with the
   per-segment statistics;
-- `captions`: `eval captions`, seeds 0-3, raw and cleaned;
+- `captions`: `eval captions`, seeds 0-11 (`--caption-seeds`), raw and cleaned;
 - `recon`: `eval recon --physics` on the held-out items (needs the CMU data);
 - `long`: `eval long-horizon` (latent rollout) on cmu_long.json, seeds 0-2;
 - `real`: `eval physics --bvh` on the real CMU pairs and salsa trials (once, not per checkpoint).
@@ -19,7 +19,7 @@ them and reads their JSON), one process per evaluation, `--jobs` at a time, each
 Results land in OUT/<label>/<evaluation>.json (OUT/real/ for the mocap); an evaluation whose JSON is
 already there is not run again, so an interrupted comparison resumes, and a new checkpoint can be
 added to an old folder. The table (markdown) is printed and written to OUT/report.md, the numbers to
-OUT/report.json. About 10 minutes per checkpoint with two jobs on a 2-core CPU.
+OUT/report.json. About 12 minutes per checkpoint with two jobs on a 2-core CPU.
 """
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ def checkpoint_arg(text: str) -> tuple:
     return label, path
 
 
-def jobs(checkpoints, kinds, cmu: Path, physics_seeds=6, timeline_seeds=8, caption_seeds=4, long_seeds=3,
+def jobs(checkpoints, kinds, cmu: Path, physics_seeds=6, timeline_seeds=8, caption_seeds=12, long_seeds=3,
          sampler=None) -> list:
     """[(output json, argv of `intercmdm ...`)] for every evaluation asked for. ``sampler``: {label:
     extra arguments of every generating evaluation} (e.g. ``["--cfg", "3.0"]``)."""
@@ -281,6 +281,9 @@ def main(argv=None) -> int:
                    "may be given twice under two labels to compare two scales")
     p.add_argument("--steps", action="append", default=[], metavar="LABEL=N", help="denoising steps, likewise")
     p.add_argument("--jobs", type=int, default=2, help="evaluations at a time (one torch thread each)")
+    p.add_argument("--caption-seeds", type=int, default=12, metavar="N",
+                   help="eval captions on seeds 0..N-1, raw and cleaned (default 12: with 4, two runs of one "
+                        "recipe differed by 3 of 24 takes)")
     p.add_argument("--only", default=",".join(KINDS), help=f"comma-separated subset of {', '.join(KINDS)}")
     p.add_argument("--cmu", default=str(ROOT.parent / "shared" / "data" / "cmu"), help="the CMU data (recon, real)")
     p.add_argument("--dry-run", action="store_true", help="print the commands and stop")
@@ -301,7 +304,9 @@ def main(argv=None) -> int:
                 p.error(f"{flag} {item!r}: expected LABEL=VALUE for a label of --checkpoint")
             sampler.setdefault(label, []).extend([flag, value])
     out = Path(a.out)
-    todo = jobs(cks, kinds, Path(a.cmu), sampler=sampler)
+    if a.caption_seeds < 1:
+        p.error(f"--caption-seeds: must be at least 1, got {a.caption_seeds}")
+    todo = jobs(cks, kinds, Path(a.cmu), caption_seeds=a.caption_seeds, sampler=sampler)
     if a.dry_run:
         for rel, argv_ in todo:
             print(f"{rel}: intercmdm {' '.join(argv_)}")
