@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Reproduces the bundled demo checkpoint v6 (intercmdm_core/checkpoints/demo) from the CMU data in
+# Reproduces the bundled demo checkpoint v7 (intercmdm_core/checkpoints/demo) from the CMU data in
 # ../shared/data/cmu (pairs, salsa, single, single_more, single_mp). See the model card.
 #
+# v7 is v6 with its DiT trained 3600 steps more with the CMU pairs weighted 3 (stage 5; V7=0 ships v6).
 # v6 is v5 with a new VAE and its DiT continued on the new latents (stage 4 below; V6=0 ships v5).
 # v5 is v4 with its DiT trained 600 steps more on data whose symmetric pairs carry a caption per person
 # (train.symmetric_own_captions; stage 3 below). v4 fine-tunes demo v3 (the checkpoint of commit 60af26b, made by that commit's tools/train_demo.sh
@@ -115,6 +116,19 @@ from intercmdm_core.checkpoint import replace_weights
 replace_weights(sys.argv[1], sys.argv[2], "vae", sys.argv[3])
 PYEOF
     FINAL=$RUNS/v6
+fi
+# 5. v7 (V7=0 ships v6): v6's DiT continued V7_STEPS steps on v6's latents with stage 3's flags and the
+#    CMU pairs weighted V7_PAIRS times salsa in the real batches (train.pairs_weight; model card, "v7")
+V7=${V7:-1}
+V7_STEPS=${V7_STEPS:-3600}
+V7_PAIRS=${V7_PAIRS:-3}
+if [ "$V7" -gt 0 ]; then
+    if [ ! -f "$RUNS/v7_dit/final/model.safetensors" ]; then
+    $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $FINAL --init $FINAL --out $RUNS/v7_dit \
+        --steps $V7_STEPS "${DIT_FLAGS[@]}" --set train.symmetric_own_captions=true \
+        --set train.pairs_weight=$V7_PAIRS
+    fi
+    FINAL=$RUNS/v7_dit/final
 fi
 rm -rf intercmdm_core/checkpoints/demo.new
 mkdir -p intercmdm_core/checkpoints/demo.new
