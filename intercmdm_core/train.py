@@ -688,6 +688,7 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
               "independent": torch.tensor([i for i, k in enumerate(kinds) if k == "independent"], dtype=torch.long)}
     sources = [meta[int(i)].group for i in groups["real"]]
     real_weights = source_weights(sources, tc.pairs_weight)
+    several_sources = len(set(sources)) > 1
     if independent_fraction is None:
         independent_fraction = len(groups["independent"]) / max(1, len(kinds))
     dit = DSCausalDiT(cfg.dit)
@@ -710,7 +711,7 @@ def train_dit(cfg: InterCMDMConfig, vae_ckpt: str | None, examples: list[Example
         if use_indep:
             pool = groups["independent"]
             gidx = pool[torch.randint(0, len(pool), (batch,), generator=gen)]
-        elif len(set(sources)) > 1:
+        elif several_sources:
             gidx = groups["real"][torch.multinomial(real_weights, batch, replacement=True, generator=gen)]
         else:
             pool = groups["real"]
@@ -818,7 +819,7 @@ def _common(p: argparse.ArgumentParser):
 def _run_summary(out: Path, steps: int, stop_after: int | None, last: dict) -> dict:
     """The JSON line a training command prints at its end: the final checkpoint, or, for a run stopped
     early with --stop-after, the step it stopped at and `<out>/last` (no final/ is written then)."""
-    if stop_after is not None and stop_after < steps:
+    if stop_after and stop_after < steps:          # as the training loops read it: 0 / None = no stop
         return {"stopped_at": stop_after, "last": str(out / "last"), "steps": steps, **last}
     return {"final": str(out / "final"), "steps": steps, **last}
 

@@ -473,3 +473,4 @@ def test_run_summary_names_final_only_when_the_run_reached_it(tmp_path):
     early = _run_summary(tmp_path, 100, 60, {"loss": 0.5})
     assert "final" not in early
     assert early["stopped_at"] == 60 and early["last"] == str(tmp_path / "last")
+    assert "final" in _run_summary(tmp_path, 100, 0, {})   # --stop-after 0 stops nothing (the loops' reading)

@@ -282,8 +282,8 @@ def main(argv=None) -> int:
     p.add_argument("--steps", action="append", default=[], metavar="LABEL=N", help="denoising steps, likewise")
     p.add_argument("--jobs", type=int, default=2, help="evaluations at a time (one torch thread each)")
     p.add_argument("--caption-seeds", type=int, default=12, metavar="N",
-                   help="eval captions on seeds 0..N-1, raw and cleaned (default 12: with 4, two runs of one "
-                        "recipe differed by 3 of 24 takes)")
+                   help="eval captions on seeds 0..N-1, raw and cleaned (default 12: 4 seeds were too few "
+                        "to rank checkpoints, docs/EVALUATION.md section 7)")
     p.add_argument("--only", default=",".join(KINDS), help=f"comma-separated subset of {', '.join(KINDS)}")
     p.add_argument("--cmu", default=str(ROOT.parent / "shared" / "data" / "cmu"), help="the CMU data (recon, real)")
     p.add_argument("--dry-run", action="store_true", help="print the commands and stop")
