@@ -151,11 +151,15 @@ def model_id(folder: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def replace_weights(base, donor, prefix: str, out, extra: dict | None = None) -> Path:
+def replace_weights(base, donor, prefix: str, out, extra: dict | None = None, blend: float = 1.0) -> Path:
     """Write to `out` the checkpoint `base` with its `prefix.*` weights taken from `donor` (e.g. a VAE
     whose decoder was fine-tuned on the same latents, into a full checkpoint). The two configs'
     `prefix` sections must agree and the donor must hold exactly the same `prefix` tensors, with the
-    same shapes. `extra` entries are added to base's extra."""
+    same shapes. `extra` entries are added to base's extra. `blend` < 1 writes the weighted mean
+    `(1 - blend) * base + blend * donor` of every floating-point `prefix` tensor instead (the average
+    of two fine-tunes of one model; integer tensors are the donor's); 1 is the plain replacement."""
+    if not 0.0 <= blend <= 1.0:
+        raise ValueError(f"replace_weights: blend must lie in [0, 1], got {blend}")
     cfg, tensors, bextra, bfolder = load_checkpoint(base)
     dcfg, dtensors, _, dfolder = load_checkpoint(donor)
     if getattr(cfg, prefix, None) is None:
@@ -171,5 +175,10 @@ def replace_weights(base, donor, prefix: str, out, extra: dict | None = None) ->
     if bad:
         raise CheckpointError(f"{dfolder}: '{bad[0]}' has shape {tuple(dtensors[bad[0]].shape)}, "
                               f"{bfolder} has {tuple(tensors[bad[0]].shape)}")
-    tensors.update({k: dtensors[k] for k in own})
+    def mixed(k):
+        a, b = tensors[k], dtensors[k]
+        if blend == 1.0 or not b.is_floating_point():
+            return b
+        return ((1.0 - blend) * a.double() + blend * b.double()).to(b.dtype)
+    tensors.update({k: mixed(k) for k in own})
     return save_checkpoint(out, cfg, tensors, {**bextra, **(extra or {})})

@@ -99,9 +99,14 @@ def test_real_mocap_reference(bench_script, shared_data, tmp_path):
 
 def test_the_held_out_items_are_the_recipes():
     """compare.py's recon and the VAE basis bench read data.cmu.DEMO_HOLDOUT; tools/train_demo.sh keeps
-    its own (bash) copy, which must name the same items."""
+    its own (bash) copies of it and of DEMO_DIT_HOLDOUT, which must name the same items."""
     from pathlib import Path
     from intercmdm_core.data.cmu import DEMO_HOLDOUT
     script = (Path(__file__).resolve().parents[1] / "tools" / "train_demo.sh").read_text()
     line = next(ln for ln in script.splitlines() if ln.startswith("HOLDOUT="))
     assert line == f'HOLDOUT="{",".join(DEMO_HOLDOUT)}"'
+    # the last DiT stage's hold-out: the same items without the synchronized walk, and nothing else
+    from intercmdm_core.data.cmu import DEMO_DIT_HOLDOUT
+    line = next(ln for ln in script.splitlines() if ln.startswith("DIT_HOLDOUT="))
+    assert line == f'DIT_HOLDOUT="{",".join(DEMO_DIT_HOLDOUT)}"'
+    assert set(DEMO_HOLDOUT) - set(DEMO_DIT_HOLDOUT) == {"20_05+21_05"}

@@ -226,6 +226,13 @@ def test_decoder_only_fine_tuning_keeps_the_encoder_and_its_latents(tmp_path):
     train_vae(apply_overrides(tiny_cfg(), ["vae.width=24"]), seqs, other, steps=1, progress=False, mirror=False)
     with pytest.raises(CheckpointError, match="config differs"):
         replace_weights(base / "final", other / "final", "vae", tmp_path / "bad")
+    # blend: the weighted mean of the two checkpoints' VAE weights
+    _, t0, _, _ = load_checkpoint(base / "final")
+    _, mix, _, _ = load_checkpoint(replace_weights(base / "final", ft / "final", "vae", tmp_path / "mix", blend=0.25))
+    moved = [k for k in b if not torch.equal(t0[k], b[k])]
+    assert moved and all(torch.allclose(mix[k], 0.75 * t0[k] + 0.25 * b[k], atol=1e-6) for k in b)
+    with pytest.raises(ValueError, match="blend"):
+        replace_weights(base / "final", ft / "final", "vae", tmp_path / "bad2", blend=1.5)
 
 
 class _PositionsVAE:

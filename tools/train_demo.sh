@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# Reproduces the bundled demo checkpoint v7 (intercmdm_core/checkpoints/demo) from the CMU data in
+# Reproduces the bundled demo checkpoint v8 (intercmdm_core/checkpoints/demo) from the CMU data in
 # ../shared/data/cmu (pairs, salsa, single, single_more, single_mp). See the model card.
 #
+# v8 is v7 with its DiT weights the mean of v7's and of a run 1800 steps on from them with the CMU pairs
+# weighted 6 and the synchronized walk 20_05+21_05 in the DiT's data (stage 6; V8=0 ships v7).
 # v7 is v6 with its DiT trained 3600 steps more with the CMU pairs weighted 3 (stage 5; V7=0 ships v6).
 # v6 is v5 with a new VAE and its DiT continued on the new latents (stage 4 below; V6=0 ships v5).
 # v5 is v4 with its DiT trained 600 steps more on data whose symmetric pairs carry a caption per person
@@ -28,6 +30,9 @@ INTRUSION_MAX_LEVEL=${INTRUSION_MAX_LEVEL:-0.3}
 DISTANCE=${DISTANCE:-0}
 # kept out of training, used for the reconstruction numbers of the model card
 HOLDOUT="20_05+21_05,007_10,005_16,006_09,002_03,60_12+61_12,94_14,135_05,test_jumping_1"
+# kept out of the DiT's data in stage 6 (v8): the same without the synchronized walk 20_05+21_05, which
+# stays out of every VAE stage (model card, "v8")
+DIT_HOLDOUT="007_10,005_16,006_09,002_03,60_12+61_12,94_14,135_05,test_jumping_1"
 # the flags every VAE stage shares, and those every DiT stage shares
 VAE_FLAGS=(--set vae.rigid_latents=$RIGID --set train.vae_batch_size=64 --set train.vae_lr=0.0001
     --set train.vae_pos_weight=16.0 --set train.vae_vel_weight=4.0 --set train.vae_bone_aug=0.1
@@ -129,6 +134,27 @@ if [ "$V7" -gt 0 ]; then
         --set train.pairs_weight=$V7_PAIRS
     fi
     FINAL=$RUNS/v7_dit/final
+fi
+# 6. v8 (V8=0 ships v7): v7's DiT trained V8_STEPS steps more with stage 5's flags, the CMU pairs
+#    weighted V8_PAIRS times salsa and the synchronized walk 20_05+21_05 in the DiT's data
+#    (DIT_HOLDOUT); then the weighted mean of v7's DiT weights and that run's, V8_BLEND of the run's
+#    (checkpoint.replace_weights(..., blend=)); the VAE stays v6's (model card, "v8")
+V8=${V8:-1}
+V8_STEPS=${V8_STEPS:-1800}
+V8_PAIRS=${V8_PAIRS:-6}
+V8_BLEND=${V8_BLEND:-0.5}
+if [ "$V8" -gt 0 ]; then
+    if [ ! -f "$RUNS/v8_dit/final/model.safetensors" ]; then
+    $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $FINAL --init $FINAL --out $RUNS/v8_dit \
+        --steps $V8_STEPS "${DIT_FLAGS[@]}" --holdout "$DIT_HOLDOUT" --set train.symmetric_own_captions=true \
+        --set train.pairs_weight=$V8_PAIRS
+    fi
+    $PY - "$FINAL" "$RUNS/v8_dit/final" "$RUNS/v8" "$V8_BLEND" <<'PYEOF'
+import sys
+from intercmdm_core.checkpoint import replace_weights
+replace_weights(sys.argv[1], sys.argv[2], "dit", sys.argv[3], blend=float(sys.argv[4]))
+PYEOF
+    FINAL=$RUNS/v8
 fi
 rm -rf intercmdm_core/checkpoints/demo.new
 mkdir -p intercmdm_core/checkpoints/demo.new

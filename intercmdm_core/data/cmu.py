@@ -283,6 +283,9 @@ def _warn(rejected: list):
 # model card's held-out numbers): pairs by their record names, single clips by their stems
 DEMO_HOLDOUT = ("20_05+21_05", "007_10", "005_16", "006_09", "002_03", "60_12+61_12", "94_14", "135_05",
                 "test_jumping_1")
+# what the demo recipe's last DiT stage keeps out (tools/train_demo.sh's DIT_HOLDOUT): the same without the
+# synchronized walk, which stays out of every VAE stage and so out of the reconstruction numbers
+DEMO_DIT_HOLDOUT = tuple(h for h in DEMO_HOLDOUT if h != "20_05+21_05")
 
 
 def pair_files(root) -> dict:
