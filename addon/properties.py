@@ -149,7 +149,8 @@ class INTERCMDM_PG_scene(PropertyGroup):
     start_candidates: IntProperty(name="Draws", default=8, min=1, max=16,
                                   description="Each segment (of a new take or an Extend) is drawn up to this "
                                   "many times, and the first draw where neither body is inside the other over "
-                                  "its first 6 s is kept (1: the seed's own draw, always)")
+                                  "its first 6 s is kept; the viewport shows a segment once its draw is kept (1: the seed's own "
+                                  "draw, always, and the first frames as soon as they are made)")
     random_seed: BoolProperty(name="Random", default=False,
                               description="Draw a new seed for every Generate (the seed used is kept with the take)")
     checkpoint: StringProperty(name="Checkpoint", subtype="DIR_PATH", default="",

@@ -126,6 +126,11 @@ class SamplerConfig:
     # let bodies meet later in the take (the demo model's card, "Draws scored over 6 s").
     start_candidates: int = 8
     start_blocks: int = 15
+    # without the draw selection (start_candidates 1: the fastest first frame), the first segment of
+    # a call runs its first block alone before the rest of its pyramid where that is exact
+    # (simultaneous and independent masks; sampler.first_alone_applies): the same latents, the first
+    # block sooner, about `steps` narrow forwards more (docs/ENGINE.md, "The first block alone")
+    first_block_alone: bool = True
 
     @classmethod
     def base(cls) -> "SamplerConfig":

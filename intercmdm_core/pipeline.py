@@ -314,7 +314,7 @@ class InterCMDMPipeline:
                              observed_person=observed_person, model_id=self.model_id, denoiser_factory=engine,
                              on_block=block_cb, on_step=on_progress, should_cancel=should_cancel,
                              start_candidates=start_candidates, score_start=score,
-                             start_blocks=sc.start_blocks)
+                             start_blocks=sc.start_blocks, first_alone=sc.first_block_alone)
             except GenerationCancelled:
                 flush()                            # the blocks done so far are all delivered
                 raise

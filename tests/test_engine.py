@@ -326,6 +326,12 @@ def test_bench_cli_smoke(capsys, tmp_path):
     assert sel["blocks_scored"] == 4 and sel["frames"] == run["runs"]["cached_fp32_48"]["frames"]
     assert all(sel[k]["total_s"] > 0 for k in ("rejected_0", "rejected_1", "rejected_3", "rejected_1_at_first_block"))
     assert "per_rejected_draw_s" in sel
+    alone = run["first_block_alone"]                    # the default runs against the plain pyramid
+    # fp32: the same latents to rounding; a reduced precision rounds the narrower views differently
+    # (int8 quantizes each call's activations with one scale), within the bench's quality limit
+    limit = 1e-4 if run["default_precision"] == "fp32" else run["quality_limit_m"]
+    assert alone["max_joint_diff_m"] < limit and set(alone["pyramid_total_s"]) == set(alone["total_s"])
+    assert alone["first_block_s"] == run["first_block_s"] and alone["pyramid_first_block_s"] > 0
 
 
 def test_merge_peaks_keeps_the_better_measurement():
@@ -528,3 +534,14 @@ def test_process_memory_settings():
     with mock.patch.object(runtime, "_libc", lambda: None):
         assert runtime.single_malloc_arena() is False
         runtime.return_freed_memory()
+
+
+@pytest.mark.parametrize("m", [dict(mask="simultaneous"), dict(mask="independent")], ids=lambda m: m["mask"])
+@pytest.mark.parametrize("hop", [1, 2])
+def test_the_first_block_alone_equal_to_uncached(model, m, hop):
+    """The first segment's first block alone (sampler first_alone): the engine gives the uncached
+    sampler's latents, which are the pyramid's."""
+    segs = [dict(m, text="first part", seconds=2.0), dict(m, text="second part", seconds=1.2)]
+    ref, out, eng = both(model, segs, window_hop=hop, first_alone=True)
+    assert rel(out, ref) < TOL
+    assert rel(out, both(model, segs, window_hop=hop)[0]) < TOL

@@ -88,3 +88,23 @@ def test_bad_arguments_name_the_argument(kwargs, word):
     nb = kwargs.pop("num_blocks")
     with pytest.raises(ValueError, match=word):
         build_mask(kind, nb, **kwargs)
+
+
+def test_first_block_is_causal_where_nothing_above_reaches_it():
+    """The first block alone (sampler.first_alone_applies) is exact where the block graph's closure from
+    a segment's first block stays at or below it: simultaneous, independent, and leader-follower with
+    delta 1 (the follower sees only the leader's same token); not where a stream attends ahead."""
+    from intercmdm_core.model.masks import block_graph, block_reach, first_block_is_causal
+    assert first_block_is_causal("simultaneous") and first_block_is_causal("independent")
+    assert first_block_is_causal("leader_follower", delta=1)
+    for delta in (2, 3, 4, 12, 30):
+        assert not first_block_is_causal("leader_follower", delta=delta)
+    for reactor in (1, 2):
+        for one_way in (False, True):
+            assert not first_block_is_causal("reactive", reactor=reactor, one_way=one_way)
+    # the closure itself: a chain 0 <- 1 <- 2 reaches 2 -> 0 in two hops, not in one
+    adj = torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=torch.bool)
+    assert not block_reach(adj, 1)[2, 0] and block_reach(adj, 2)[2, 0] and block_reach(adj, 1)[2, 1]
+    g = block_graph(build_mask("independent", 2, 3), 2, 3)
+    assert g.tolist() == [[True, False, False, False], [True, True, False, False],
+                          [False, False, True, False], [False, False, True, True]]

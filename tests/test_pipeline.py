@@ -349,3 +349,29 @@ def test_window_hop_in_the_config_and_through_generate(open_pipe):
         assert np.abs(np.concatenate([first.joints, rest.joints], 1) - out[1].joints).max() < 1e-5
     finally:
         sc.window_hop = old
+
+
+def test_the_first_block_alone_by_default_without_the_selection(open_pipe):
+    """sampler.first_block_alone (default on): with one draw the take's first segment runs its first
+    block alone first (its progress count has `steps` iterations more), the same motion to float
+    rounding; with the draw selection, or the option off, the plain pyramid."""
+    assert SamplerConfig().first_block_alone and InterCMDMConfig.preset("demo").sampler.first_block_alone
+    segs = [{"text": "walk, shake hands", "seconds": 0.8}, {"text": "wave", "seconds": 0.4}]
+    tl = parse_timeline({"segments": segs})
+    sc = open_pipe.config.sampler
+    runs = {}
+    was = sc.first_block_alone
+    try:
+        for alone in (True, False):
+            sc.first_block_alone = alone
+            for draws in (1, 2):
+                seen = []
+                m = raw_generate(open_pipe, tl, seed=4, steps=3, start_candidates=draws,
+                                 on_progress=lambda d, t: seen.append(t))
+                runs[alone, draws] = (m.joints, seen[-1])
+    finally:
+        sc.first_block_alone = was
+    steps = 3
+    assert runs[True, 1][1] == runs[False, 1][1] + steps              # only the first segment
+    assert runs[True, 2][1] == runs[False, 2][1]                      # the selection: the pyramid
+    assert np.abs(runs[True, 1][0] - runs[False, 1][0]).max() < 1e-5

@@ -340,3 +340,85 @@ def test_caption_per_person_in_the_state_and_old_states_still_extend(tiny_model)
     from intercmdm_core.sampling.rollout import segment_captions
     assert [segment_captions(s) for s in rest.segments] == [("walk", "walk", "walk"),
                                                            ("squat | walk on", "squat", "walk on")]
+
+
+class Recorder:
+    """A real model's denoiser that records the view of every call."""
+
+    def __init__(self, model, cond):
+        self.inner = Denoiser(model, cond, uncond_text(*cond), 2.0)
+        self.views = []
+
+    def __call__(self, z, k, mask, positions):
+        self.views.append((int(positions[0]) // BS, int(positions[-1]) // BS, k.clone()))
+        return self.inner(z, k, mask, positions)
+
+
+def _segment(model, first_alone, kind="simultaneous", delta=None, context_blocks=0, n=5, steps=4, stagger=2,
+             hop=1, window=4, probe=None):
+    cond = encode("two people walk")
+    rec = Recorder(model, cond)
+    ctx = torch.randn(2, context_blocks * BS, model.cfg.latent_dim, generator=torch.Generator().manual_seed(1))
+    blocks, progress = [], []
+    out = sample_segment(rec, ctx, SegmentSpec(context_blocks, n, kind, delta), block_size=BS,
+                         latent_dim=model.cfg.latent_dim, steps=steps, stagger=stagger, window_blocks=window,
+                         seed=2, window_hop=hop, first_alone=first_alone, probe=probe,
+                         on_block=lambda b, _z: blocks.append((b, len(rec.views))),
+                         on_step=lambda d, t: progress.append((d, t)))
+    return out, rec, blocks, progress
+
+
+@pytest.mark.parametrize("kind", ["simultaneous", "independent"])
+@pytest.mark.parametrize("context_blocks,hop", [(0, 1), (3, 1), (6, 2)])
+def test_the_first_block_alone_is_the_pyramid(tiny_model, kind, context_blocks, hop):
+    """first_alone: the first block's `steps` iterations come first, in views that end at it and start
+    where the pyramid's would; then the pyramid; the latents are the pyramid's to float rounding."""
+    steps, stagger, n = 4, 2, 5
+    ref, rec0, blocks0, _ = _segment(tiny_model, False, kind, context_blocks=context_blocks, hop=hop)
+    out, rec, blocks, progress = _segment(tiny_model, True, kind, context_blocks=context_blocks, hop=hop)
+    assert rel_diff(out, ref) < 1e-5
+    s0 = context_blocks
+    assert [b for b, _ in blocks] == [b for b, _ in blocks0] == list(range(s0, s0 + n))
+    assert blocks[0][1] == steps and blocks0[0][1] == steps                 # forwards before the first block
+    first = rec.views[:steps]
+    assert all(hi == s0 for _, hi, _ in first)                               # the view ends at the first block
+    assert [lo for lo, _, _ in first] == [lo for lo, _, _ in rec0.views[:steps]]
+    assert max(hi for _, hi, _ in rec0.views[:steps]) > s0                   # the pyramid's did not
+    # then the pyramid without its first `stagger` iterations (the first block alone in flight)
+    assert len(rec.views) == steps + len(rec0.views) - stagger
+    assert [(lo, hi) for lo, hi, _ in rec.views[steps:]] == [(lo, hi) for lo, hi, _ in rec0.views[stagger:]]
+    for (_, _, k), (_, _, k0) in zip(rec.views[steps:], rec0.views[stagger:]):
+        assert torch.equal(k, k0)                      # the first block replayed at its own levels
+    # the progress count: the pyramid's iterations plus the first block's own
+    assert progress[-1] == (steps + (n - 1) * stagger + steps,) * 2
+    assert [d for d, _ in progress] == list(range(1, progress[-1][0] + 1))
+
+
+@pytest.mark.parametrize("kind,delta", [("leader_follower", 4), ("reactive", None)])
+def test_the_first_block_alone_is_ignored_where_it_would_not_be_exact(tiny_model, kind, delta):
+    ref, rec0, blocks0, _ = _segment(tiny_model, False, kind, delta)
+    out, rec, blocks, _ = _segment(tiny_model, True, kind, delta)
+    assert torch.equal(out, ref) and len(rec.views) == len(rec0.views) and blocks == blocks0
+
+
+def test_the_first_block_alone_under_a_probe(tiny_model):
+    """A probe looks at the first block as soon as it is clean (after `steps` forwards) and may abandon
+    the run there; one that passes gets the pyramid's latents."""
+    from intercmdm_core.sampling.sampler import StartRejected
+    seen = []
+
+    def reject(z):
+        seen.append(z.shape[1])
+        raise StartRejected
+
+    with pytest.raises(StartRejected):
+        _segment(tiny_model, True, probe=(3, reject))
+    assert seen == [BS]
+    ref = _segment(tiny_model, False)[0]
+    out, rec, blocks, _ = _segment(tiny_model, True, probe=(3, lambda z: False))
+    assert rel_diff(out, ref) < 1e-5
+    assert [b for b, _ in blocks] == list(range(5)) and blocks[0][1] > 4      # held until 3 blocks passed
+
+
+def rel_diff(a, b):
+    return float((a - b).abs().max() / b.abs().max().clamp_min(1e-12))

@@ -20,7 +20,12 @@ SEGS = [{"text": "walk, shake hands", "seconds": 0.8}, {"text": "wave", "seconds
 
 @pytest.fixture(scope="module")
 def pipe(open_pipe):          # conftest: the tiny config, random weights everywhere
-    return open_pipe
+    # the plain runs these tests compare with keep the first block in the pyramid, as the selection
+    # does, so that "the same take" means bit for bit (the first block alone: test_sampler.py)
+    sc = open_pipe.config.sampler
+    was, sc.first_block_alone = sc.first_block_alone, False
+    yield open_pipe
+    sc.first_block_alone = was
 
 
 class Scores:

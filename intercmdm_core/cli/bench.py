@@ -536,12 +536,13 @@ def bench_preset(name: str, a) -> dict:
 
     # -- latency and totals, one caption --------------------------------------------------------
     res["total_s"], res["runs"] = {}, {}
-    ref = {}
+    ref, joints = {}, {}
     for f in lat_frames:
         for label, eng in engines.items():
             _log(f"  {name}: {f} frames, cached {label}")
             r = timed_generate(pipe, _timeline(f, None), steps=steps, engine=eng, repeat=a.repeat)
             row = {k: v for k, v in r.items() if k not in ("joints", "latents")}
+            joints[label, f] = r["joints"]
             if label == "fp32":
                 ref[f] = (r["joints"], r["latents"])
             else:
@@ -613,6 +614,25 @@ def bench_preset(name: str, a) -> dict:
     _log(f"  {name}: {f} frames, cached {best_label}, with the draw selection (forced scores)")
     res["start_selection"] = start_selection_cost(pipe, _timeline(f, None), steps=steps, engine=engines[best_label],
                                                   plain=main_run)
+
+    # -- the first block alone (sampler.first_block_alone, on in the runs above) against the pyramid --
+    sc = pipe.config.sampler
+    if sc.first_block_alone:
+        _log(f"  {name}: {'/'.join(map(str, lat_frames))} frames, cached {best_label}, the first block in the pyramid")
+        sc.first_block_alone = False
+        try:
+            pyr = {fr: timed_generate(pipe, _timeline(fr, None), steps=steps, engine=engines[best_label],
+                                      repeat=a.repeat) for fr in lat_frames}
+        finally:
+            sc.first_block_alone = True
+        res["first_block_alone"] = {
+            "first_block_s": res["first_block_s"],
+            "pyramid_first_block_s": min(r["first_block_s"] for r in pyr.values()),
+            "total_s": {str(fr): res["runs"][f"cached_{best_label}_{fr}"]["total_s"] for fr in lat_frames},
+            "pyramid_total_s": {str(fr): r["total_s"] for fr, r in pyr.items()},
+            "steady_fps": main_run["steady_fps"], "pyramid_steady_fps": pyr[lat_frames[-1]]["steady_fps"],
+            "max_joint_diff_m": max(float(np.abs(pyr[fr]["joints"] - joints[best_label, fr]).max())
+                                    for fr in lat_frames)}
 
     # -- timeline length and caption density: in a fresh process that holds only the chosen engine,
     #    so that its peak RSS is what a user's process needs (text encoder included) ------------------
@@ -770,6 +790,12 @@ def table(report: dict) -> str:
                          f"+{ss['per_rejected_draw_s']:.3f} s per draw rejected at its last scored block, "
                          f"+{ss['rejected_1_at_first_block']['extra_s'] - ss['rejected_0']['extra_s']:.3f} s "
                          f"for one rejected at its first")
+        if "first_block_alone" in r:
+            fa = r["first_block_alone"]
+            lines.append(f"first block alone: first block {fa['first_block_s']:.3f} s against "
+                         f"{fa['pyramid_first_block_s']:.3f} s in the pyramid; totals {fa['total_s']} against "
+                         f"{fa['pyramid_total_s']}; steady {fa['steady_fps']} against {fa['pyramid_steady_fps']} FPS; "
+                         f"max joint difference {fa['max_joint_diff_m']} m")
         if "scaling" in r:
             for f, v in r["scaling"].items():
                 lines.append(f"  {f:>5s} frames, {v['captions']} captions: {v['ms_per_frame']:.2f} ms/frame "

@@ -71,3 +71,42 @@ def build_mask(kind: str, num_blocks: int, block_size: int = 3, *, delta: int | 
     bottom = torch.cat([q21, q22], dim=1)
     return torch.cat([top, bottom], dim=0)
 
+
+
+def block_graph(mask: torch.Tensor, num_blocks: int, block_size: int) -> torch.Tensor:
+    """The mask at block level: [2N, 2N] bool, node p * N + b (person-major), True where some token of
+    the query block may attend to some token of the key block."""
+    n = num_blocks
+    return mask.view(2, n, block_size, 2, n, block_size).any(dim=5).any(dim=2).reshape(2 * n, 2 * n)
+
+
+def block_reach(adj: torch.Tensor, hops: int) -> torch.Tensor:
+    """What each node of a block graph depends on through at most `hops` attention layers (itself
+    included): the reflexive closure of `adj` in `hops` steps, [M, M] bool."""
+    eye = torch.eye(adj.shape[0], dtype=torch.bool)
+    r = eye | adj if hops >= 1 else eye
+    a = adj.float()
+    for _ in range(max(0, hops - 1)):
+        nxt = r | ((r.float() @ a) > 0)
+        if torch.equal(nxt, r):
+            break
+        r = nxt
+    return r
+
+
+def first_block_is_causal(kind: str, block_size: int = 3, *, delta: int | None = None, reactor: int = 2,
+                          one_way: bool = False) -> bool:
+    """Whether a segment's first block (both people) depends, through any number of layers, on
+    nothing but itself and the blocks below it: then its whole denoising trajectory can be run before
+    any later block's (`sampler.sample_segment(first_alone=True)`). True for the simultaneous and
+    independent masks; false where a stream attends ahead (leader-follower with delta > 1, reactive).
+    Decided on a view of one context block, the first block, and enough blocks above it for the
+    leader-follower window to show."""
+    validate_mask_args(kind, delta=delta, reactor=reactor)
+    ahead = -(-int(delta or 0) // block_size)
+    nv = 3 + ahead
+    reach = block_reach(block_graph(build_mask(kind, nv, block_size, delta=delta, reactor=reactor,
+                                               one_way=one_way), nv, block_size), 2 * nv)
+    rows = [1, nv + 1]
+    later = [p * nv + b for p in range(2) for b in range(2, nv)]
+    return not bool(reach[rows][:, later].any())

@@ -65,7 +65,7 @@ import torch.nn.functional as F
 
 from ..runtime import return_freed_memory
 from ..model.dit import apply_rope, person_text_bias
-from ..model.masks import build_mask
+from ..model.masks import block_graph, block_reach, build_mask
 
 __all__ = ["StreamEngine", "CachedDenoiser", "physical_cores", "model_flops_per_token", "PRECISIONS"]
 
@@ -243,11 +243,11 @@ class StreamEngine:
             return hit
         bs, L = self.cfg.block_size, self.cfg.layers
         ext = build_mask(spec.kind, nv + 1, bs, delta=spec.delta, reactor=spec.reactor, one_way=spec.one_way)
-        adj = ext.view(2, nv + 1, bs, 2, nv + 1, bs).any(dim=5).any(dim=2).reshape(2 * (nv + 1), 2 * (nv + 1))
-        r_fin, r_need = _closure(adj, L - 1), None
+        adj = block_graph(ext, nv + 1, bs)
+        r_fin, r_need = block_reach(adj, L - 1), None
         view_nodes = torch.tensor([p * (nv + 1) + i for p in range(2) for i in range(nv)])
         a_view = adj[view_nodes][:, view_nodes]
-        r_need = _closure(a_view, L)
+        r_need = block_reach(a_view, L)
         view_mask = build_mask(spec.kind, nv, bs, delta=spec.delta, reactor=spec.reactor, one_way=spec.one_way)
         out = (r_fin, r_need, view_mask)
         if len(self._graphs) > 256:
@@ -259,17 +259,6 @@ class StreamEngine:
         self.stats["cache_bytes"] = nbytes
         self.stats["cache_bytes_peak"] = max(self.stats["cache_bytes_peak"], nbytes)
         self.stats["cache_tokens_peak"] = max(self.stats["cache_tokens_peak"], tokens)
-
-
-def _closure(adj: torch.Tensor, hops: int) -> torch.Tensor:
-    r = torch.eye(adj.shape[0], dtype=torch.bool) | adj if hops >= 1 else torch.eye(adj.shape[0], dtype=torch.bool)
-    a = adj.float()
-    for _ in range(max(0, hops - 1)):
-        nxt = r | ((r.float() @ a) > 0)
-        if torch.equal(nxt, r):
-            break
-        r = nxt
-    return r
 
 
 def _groups(n: list[int]) -> list[tuple[int, ...]]:
@@ -655,9 +644,9 @@ class CachedDenoiser:
                 self._clear()
                 self.lo = lo
             self._last_mask = mask.cpu().clone()
-            adj = mask.cpu().view(2, nv, bs, 2, nv, bs).any(dim=5).any(dim=2).reshape(2 * nv, 2 * nv)
-            r_need = _closure(adj, L)
-            r_v = _closure(adj, L - 1)
+            adj = block_graph(mask.cpu(), nv, bs)
+            r_need = block_reach(adj, L)
+            r_v = block_reach(adj, L - 1)
             # no knowledge beyond the view: every entry depends on the view's top
             r_fin = torch.zeros(2 * (nv + 1), 2 * (nv + 1), dtype=torch.bool)
             vn = torch.tensor([p * (nv + 1) + i for p in range(2) for i in range(nv)])

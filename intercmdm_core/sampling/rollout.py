@@ -26,7 +26,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from ..checkpoint import read_header
-from .sampler import Denoiser, SegmentSpec, sample_segment, uncond_text
+from .sampler import Denoiser, SegmentSpec, first_alone_applies, sample_segment, segment_iterations, uncond_text
 from .start import choose_draw, selection_iterations
 from ..timeline import Segment, Timeline, caption_label
 
@@ -138,7 +138,8 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
             observed_person: int = 1, model_id: str = "", denoiser_factory: Callable | None = None,
             on_block: Callable | None = None, on_step: Callable | None = None,
             should_cancel: Callable | None = None, window_hop: int = 1, start_candidates: int = 1,
-            score_start: Callable | None = None, start_blocks: int = 6) -> RolloutState:
+            score_start: Callable | None = None, start_blocks: int = 6,
+            first_alone: bool = False) -> RolloutState:
     """Run every segment of `timeline` after `state` (or from scratch) and return the new state.
 
     encode_text(caption) -> (tokens [1, L, d_text], mask [1, L]), called once per distinct caption
@@ -157,6 +158,11 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
     covered go to `state.meta["draws"]` (a list, one entry per segment that was selected, with its
     index in `state.segments`); a new take's first segment's also to `state.meta["start"]`. The
     progress count includes the selection's iterations.
+    first_alone: the call's first segment (a new take's start, or an Extend's first new segment: the
+    frames a user waits for) runs its first block alone first where that is exact
+    (`sampler.sample_segment(first_alone=True)`) and no draw selection holds its blocks back: the
+    same latents, the first block sooner, about `steps` narrow forwards more. Later segments are made
+    while the earlier ones play.
     """
     bs = model.cfg.block_size
     d = model.cfg.latent_dim
@@ -177,8 +183,13 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
     obs = state.observed.to(dev) if state.observed is not None else None
     resolved = [seg.resolved(mask, delta, reactor) for seg in timeline.segments]
     counts = [s.num_blocks(bs * 4) for s in resolved]
-    iters = [(c - 1) * stagger + steps for c in counts]
     select = obs is None and score_start is not None and start_candidates != 1
+    # the first block alone only where blocks stream as they come: the selection holds them back
+    # until its scored blocks are clean, which a first block alone would only delay
+    alones = [i == 0 and not select and first_alone_applies(
+        SegmentSpec(0, c, s.mask, s.delta, s.reactor, s.one_way), bs, first_alone, obs is not None)
+        for i, (s, c) in enumerate(zip(resolved, counts))]
+    iters = [segment_iterations(c, steps, stagger, a) for c, a in zip(counts, alones)]
     pres = [selection_iterations(start_candidates, c, start_blocks, steps, stagger) if select else 0
             for c in counts]
     total, done_before = sum(iters) + sum(pres), 0
@@ -192,11 +203,11 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
         cond = (cond[0].to(dev), cond[1].to(dev))
         return cond, (uncond_text(*cond) if cfg_scale != 1.0 else None)
 
-    for n_seg, (seg, count, it, pre) in enumerate(zip(resolved, counts, iters, pres)):
+    for n_seg, (seg, count, it, pre, alone) in enumerate(zip(resolved, counts, iters, pres, alones)):
         cond, unc = condition(seg)
         spec = SegmentSpec(state.next_block, count, seg.mask, seg.delta, seg.reactor, seg.one_way)
 
-        def run(v=0, probe=None, step=None, cond=cond, unc=unc, spec=spec, base=done_before + pre):
+        def run(v=0, probe=None, step=None, cond=cond, unc=unc, spec=spec, base=done_before + pre, alone=alone):
             def step_cb(i, _n):
                 if step is not None:                       # the selection counts its candidates
                     step(i)
@@ -206,7 +217,7 @@ def rollout(model, encode_text: Callable, timeline: Timeline, *, steps: int, sta
                                   steps=steps, stagger=stagger, window_blocks=window_blocks, seed=state.seed,
                                   shift=shift, observed=obs, observed_person=state.observed_person or 1,
                                   on_block=on_block, on_step=step_cb, should_cancel=should_cancel,
-                                  window_hop=window_hop, variant=v, probe=probe)
+                                  window_hop=window_hop, variant=v, probe=probe, first_alone=alone)
 
         if select:
             # run per candidate until the segment's first blocks are scored (start.py)

@@ -38,7 +38,7 @@ from typing import Callable
 
 import torch
 
-from ..model.masks import build_mask
+from ..model.masks import build_mask, first_block_is_causal
 
 
 class GenerationCancelled(RuntimeError):
@@ -81,6 +81,21 @@ def block_noise(seed: int, block: int, shape, device=None, variant: int = 0) -> 
 
 def pyramid_iterations(num_blocks: int, steps: int, stagger: int) -> int:
     return (num_blocks - 1) * stagger + steps
+
+
+def first_alone_applies(spec: "SegmentSpec", block_size: int, first_alone: bool, reaction: bool = False) -> bool:
+    """Whether `sample_segment(first_alone=True)` runs the segment's first block alone: only where
+    that is exact (`masks.first_block_is_causal`: the simultaneous and independent masks), outside
+    reaction mode, and for a segment of more than one block."""
+    return (bool(first_alone) and not reaction and spec.num_blocks > 1
+            and first_block_is_causal(spec.kind, block_size, delta=spec.delta, reactor=spec.reactor,
+                                      one_way=spec.one_way))
+
+
+def segment_iterations(num_blocks: int, steps: int, stagger: int, first_alone: bool = False) -> int:
+    """Iterations of a segment as `sample_segment` counts them (`on_step`): the pyramid's, plus the
+    first block's own `steps` when it runs alone first (`first_alone_applies`)."""
+    return pyramid_iterations(num_blocks, steps, stagger) + (steps if first_alone and num_blocks > 1 else 0)
 
 
 def blocks_in_flight(g: int, num_blocks: int, steps: int, stagger: int) -> list[int]:
@@ -131,7 +146,8 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
                    shift: float = 1.0, observed: torch.Tensor | None = None, observed_person: int = 1,
                    on_block: Callable | None = None, on_step: Callable | None = None,
                    should_cancel: Callable | None = None, window_hop: int = 1,
-                   variant: int = 0, probe: tuple[int, Callable] | None = None) -> torch.Tensor:
+                   variant: int = 0, probe: tuple[int, Callable] | None = None,
+                   first_alone: bool = False) -> torch.Tensor:
     """Generate `spec.num_blocks` blocks after `context`.
 
     context: clean latents [2, start_block*B, d_z] of every earlier block (only the last
@@ -147,6 +163,12 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
     `StartRejected` (or anything else) to abandon the run, returns True to pass it at once, or returns
     False to look at the next block; after the m-th block the run has passed. Until it has, on_block is
     held back, then fired for the blocks held in order, so a run that is abandoned delivers nothing.
+    first_alone: where `first_alone_applies`, the first block's `steps` iterations run first, each in
+    the view the pyramid would give it cut at the block's top, and the pyramid then replays its other
+    blocks with the first block's recorded states: the same latents (to float rounding), the first
+    block clean after `steps` narrow forwards instead of `steps` forwards over up to steps / stagger
+    blocks, at the price of those `steps` forwards more in all (`segment_iterations`). Elsewhere it is
+    ignored.
     """
     if stagger < 1:
         raise ValueError(f"stagger: must be >= 1, got {stagger}")
@@ -177,7 +199,10 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
         for j in range(n):
             x[j][obs_p] = observed[(s0 + j) * bs:(s0 + j + 1) * bs]
     done = [0] * n
-    total = pyramid_iterations(n, steps, stagger)
+    alone = first_alone_applies(spec, block_size, first_alone, reaction)
+    pyramid = pyramid_iterations(n, steps, stagger)
+    total = segment_iterations(n, steps, stagger, alone)
+    history: list[torch.Tensor] = []   # the first block's state before each of its updates (alone)
     held = None                        # blocks finished before the probe has passed
     probed = 0                         # blocks the probe has looked at
     if probe is not None:
@@ -185,13 +210,18 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
         if probe_m < 1:
             raise ValueError(f"probe: needs at least one block, got {probe[0]!r}")
         held = []
-    for g in range(total):
+    # the first block alone: its `steps` iterations first, in a view that ends at it (exact: under
+    # this mask nothing above it reaches it), then the pyramid with that block's recorded states
+    passes = [(g, True) for g in range(steps)] if alone else []
+    passes += [(g, False) for g in range(pyramid)]
+    for count, (g, first_pass) in enumerate(passes, start=1):
         if should_cancel is not None and should_cancel():
             raise GenerationCancelled("generation cancelled")
         active = blocks_in_flight(g, n, steps, stagger)
-        if not active:          # stagger > steps leaves idle iterations between blocks
+        update = [0] if first_pass else [j for j in active if not (alone and j == 0)]
+        if not update:          # stagger > steps leaves idle iterations between blocks
             if on_step is not None:
-                on_step(g + 1, total)
+                on_step(count, total)
             continue
         front = min(n - 1, g // stagger)
         low = active[0]
@@ -199,12 +229,17 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
         if reaction:
             hi = max(hi, min(total_obs_blocks - 1, s0 + low + window_blocks - 1))
         lo = view_bottom(s0, low, hi, window_blocks, window_hop)
+        if first_pass:
+            hi = s0                      # the same bottom as the pyramid's at g, the first block on top
         zs, ks = [], []
         for b in range(lo, hi + 1):
             j = b - s0
             if j < 0:
                 zb = context[:, b * bs:(b + 1) * bs]
                 kb = torch.zeros(2, dtype=torch.float64)
+            elif alone and j == 0 and not first_pass and g < steps:
+                zb = history[g]          # the first block as it was at this iteration of the pyramid
+                kb = torch.full((2,), float(ts[g]), dtype=torch.float64)
             elif j < n and j * stagger <= g:
                 zb = x[j]
                 kb = torch.full((2,), float(ts[done[j]]), dtype=torch.float64)
@@ -224,10 +259,12 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
                           one_way=spec.one_way, device=dev)
         positions = torch.arange(lo * bs, (hi + 1) * bs, device=dev)
         if begin is not None:
-            v = denoiser(z, k, mask, positions, in_flight=[s0 + j for j in active])[0]
+            v = denoiser(z, k, mask, positions, in_flight=[s0 + j for j in update])[0]
         else:
             v = denoiser(z, k, mask, positions)[0]
-        for j in active:
+        if first_pass:
+            history.append(x[0])
+        for j in update:
             b = s0 + j
             vb = v[:, (b - lo) * bs:(b - lo + 1) * bs]
             dt = float(ts[done[j] + 1] - ts[done[j]])
@@ -251,5 +288,5 @@ def sample_segment(denoiser: Callable, context: torch.Tensor, spec: SegmentSpec,
                         on_block(s0 + j, x[j])
                 held = None
         if on_step is not None:
-            on_step(g + 1, total)
+            on_step(count, total)
     return torch.cat(x, dim=1)

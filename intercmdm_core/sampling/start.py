@@ -20,7 +20,8 @@ block that scores above 0; a run whose scored blocks all score 0 goes on and is 
 is drawn twice). So the first clean variant is kept; if none is, the one whose bodies met latest (the
 earliest on ties: the last candidate goes on when it is that one, otherwise it is run again). A seed
 whose own draw is clean keeps it at the cost of its decodes: its take is bit for bit what it is
-without the selection. The scored blocks are the segment's own under every mask (the blocks in
+without the selection with the first block in the pyramid (`sampler.first_block_alone` off; with it
+on, which only a run without the selection uses, to float rounding). The scored blocks are the segment's own under every mask (the blocks in
 flight beside them included), and nothing reaches `on_block` before a run has passed. Reaction mode
 draws without selection (the observed person is given).
 """
