@@ -332,6 +332,11 @@ def test_bench_cli_smoke(capsys, tmp_path):
     limit = 1e-4 if run["default_precision"] == "fp32" else run["quality_limit_m"]
     assert alone["max_joint_diff_m"] < limit and set(alone["pyramid_total_s"]) == set(alone["total_s"])
     assert alone["first_block_s"] == run["first_block_s"] and alone["pyramid_first_block_s"] > 0
+    # steady: the frames after the second block over the time after it
+    r48 = run["runs"]["cached_fp32_48"]
+    assert r48["second_block_s"] > r48["first_block_s"]
+    assert r48["steady_fps"] == pytest.approx((r48["frames"] - 24) / (r48["total_s"] - r48["second_block_s"]),
+                                              rel=0.01)
 
 
 def test_merge_peaks_keeps_the_better_measurement():

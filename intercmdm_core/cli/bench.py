@@ -264,19 +264,24 @@ def _captions(quick: bool, seg_frames: int):
 
 def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1, start_candidates=1):
     """Best-of-`repeat` run: dict with first-block latency, total, CPU time, steady FPS, peak RSS, and
-    (for the engine) its FLOP count at the first block and in all, forwards, slides, segments."""
+    (for the engine) its FLOP count at the first and second blocks and in all, forwards, slides,
+    segments. steady_fps: the frames after the second block over the time after it, the rate once
+    the start-up is done whatever its order (with the first block alone the pyramid's first forwards
+    come after the first block; `steady_fps_after_first_block` is the rate after the first block)."""
     import torch
     cuda = pipe.device.type == "cuda"
     best = None
     for _ in range(repeat):
-        first = [None, 0.0]
+        first, second = [None, 0.0], [None, 0.0]
         peak = [rss_mb()]
         t0 = [0.0]
 
         def on_block(_f, _j):
-            if first[0] is None:
-                first[0] = time.perf_counter() - t0[0]
-                first[1] = engine.stats["flops"] if hasattr(engine, "stats") else 0.0
+            for mark in (first, second):
+                if mark[0] is None:
+                    mark[0] = time.perf_counter() - t0[0]
+                    mark[1] = engine.stats["flops"] if hasattr(engine, "stats") else 0.0
+                    break
             peak[0] = max(peak[0], rss_mb())
 
         if hasattr(engine, "reset_stats"):
@@ -294,10 +299,13 @@ def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1, start_can
             torch.cuda.synchronize()
         total = time.perf_counter() - t0[0]
         cpu = time.process_time() - c0
-        frames = motion.num_frames
+        frames, bf = motion.num_frames, pipe.config.block_frames
         r = {"frames": frames, "captions": len(timeline.segments), "total_s": round(total, 4),
              "cpu_s": round(cpu, 4), "first_block_s": round(first[0], 4),
-             "steady_fps": round((frames - 12) / max(1e-9, total - first[0]), 2) if frames > 12 else None,
+             "second_block_s": round(second[0], 4) if second[0] is not None else None,
+             "steady_fps": round((frames - 2 * bf) / max(1e-9, total - second[0]), 2) if frames > 2 * bf else None,
+             "steady_fps_after_first_block": (round((frames - bf) / max(1e-9, total - first[0]), 2)
+                                              if frames > bf else None),
              "fps": round(frames / total, 2), "ms_per_frame": round(1000 * total / frames, 3),
              "cpu_ms_per_frame": round(1000 * cpu / frames, 3), "peak_rss_mb": round(peak[0], 1)}
         if cuda:
@@ -305,6 +313,7 @@ def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1, start_can
         if hasattr(engine, "stats"):
             st = engine.stats
             r.update(gflop=round(st["flops"] / 1e9, 2), first_gflop=round(first[1] / 1e9, 2),
+                     second_gflop=round(second[1] / 1e9, 2),
                      gflops=round(st["flops"] / 1e9 / total, 2),
                      cache_mb_peak=round(st["cache_bytes_peak"] / 2 ** 20, 2),
                      cache_tokens_peak=st["cache_tokens_peak"], forwards=st["calls"], slides=st["slides"],
@@ -458,10 +467,11 @@ def choose_threads(pipe, engine, steps: int, frames: int = 60, repeat: int = 2) 
     return {"chosen": best, "measured_total_s": {str(t): min(v) for t, v in times.items()}, "frames": frames}
 
 
-def roofline(run: dict, weight_bytes: int, peaks: dict, precision: str, steps: int) -> dict:
+def roofline(run: dict, weight_bytes: int, peaks: dict, precision: str, steps: int, block_frames: int = 12) -> dict:
     """A run against its floors. First block: `steps` forwards, each reading the engine's weights once
     (both CFG branches share the read), so the memory floor is steps x weight bytes / bandwidth; its
-    compute floor is its FLOPs / the precision's square-GEMM peak. Steady state: its FLOPs / peak."""
+    compute floor is its FLOPs / the precision's square-GEMM peak. Steady state (after the second
+    block, as `timed_generate`'s steady_fps): its FLOPs / peak."""
     bw = peaks.get("memory_read_gbps")
     peak = peaks.get(f"{precision}_square_1024")
     out = {"precision": precision, "weight_mb": round(weight_bytes / 2 ** 20, 1), "passes": steps,
@@ -475,12 +485,12 @@ def roofline(run: dict, weight_bytes: int, peaks: dict, precision: str, steps: i
         out["first_block_compute_floor_s"] = round(comp, 4)
         floor = max(comp, out.get("first_block_memory_floor_s", 0.0))
         out["first_block_vs_floor"] = round(run["first_block_s"] / floor, 2) if floor else None
-        steady_gflop = run["gflop"] - run["first_gflop"]
-        steady_s = run["total_s"] - run["first_block_s"]
+        steady_gflop = run["gflop"] - run.get("second_gflop", 0.0)
+        steady_s = run["total_s"] - (run.get("second_block_s") or 0.0)
         if steady_gflop > 0 and steady_s > 0:
             out["steady_gflops"] = round(steady_gflop / steady_s, 1)
             out["steady_share_of_peak"] = round(steady_gflop / steady_s / peak, 3)
-            out["steady_fps_at_peak"] = round((run["frames"] - 12) / (steady_gflop / peak), 1)
+            out["steady_fps_at_peak"] = round((run["frames"] - 2 * block_frames) / (steady_gflop / peak), 1)
     return out
 
 
@@ -588,7 +598,7 @@ def bench_preset(name: str, a) -> dict:
         fr = min((res["runs"][f"cached_{label}_{f}"] for f in lat_frames), key=lambda r: r["first_block_s"])
         run["first_block_s"], run["first_gflop"] = fr["first_block_s"], fr["first_gflop"]
         res["roofline"][label] = roofline(run, eng.weight_bytes(), a.peaks_1 if threads == 1 else a.peaks,
-                                          label, steps)
+                                          label, steps, cfg.block_frames)
 
     # -- cached vs naive at 300 frames, same process ---------------------------------------------
     f = lat_frames[-1]
@@ -631,6 +641,10 @@ def bench_preset(name: str, a) -> dict:
             "total_s": {str(fr): res["runs"][f"cached_{best_label}_{fr}"]["total_s"] for fr in lat_frames},
             "pyramid_total_s": {str(fr): r["total_s"] for fr, r in pyr.items()},
             "steady_fps": main_run["steady_fps"], "pyramid_steady_fps": pyr[lat_frames[-1]]["steady_fps"],
+            "steady_fps_after_first_block": main_run["steady_fps_after_first_block"],
+            "pyramid_steady_fps_after_first_block": pyr[lat_frames[-1]]["steady_fps_after_first_block"],
+            "second_block_s": main_run["second_block_s"],
+            "pyramid_second_block_s": pyr[lat_frames[-1]]["second_block_s"],
             "max_joint_diff_m": max(float(np.abs(pyr[fr]["joints"] - joints[best_label, fr]).max())
                                     for fr in lat_frames)}
 
@@ -794,7 +808,10 @@ def table(report: dict) -> str:
             fa = r["first_block_alone"]
             lines.append(f"first block alone: first block {fa['first_block_s']:.3f} s against "
                          f"{fa['pyramid_first_block_s']:.3f} s in the pyramid; totals {fa['total_s']} against "
-                         f"{fa['pyramid_total_s']}; steady {fa['steady_fps']} against {fa['pyramid_steady_fps']} FPS; "
+                         f"{fa['pyramid_total_s']}; second block {fa['second_block_s']} against "
+                         f"{fa['pyramid_second_block_s']} s; steady {fa['steady_fps']} against "
+                         f"{fa['pyramid_steady_fps']} FPS (after the first block: {fa['steady_fps_after_first_block']} "
+                         f"against {fa['pyramid_steady_fps_after_first_block']}); "
                          f"max joint difference {fa['max_joint_diff_m']} m")
         if "scaling" in r:
             for f, v in r["scaling"].items():
