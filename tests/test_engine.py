@@ -9,7 +9,7 @@ import torch
 
 from intercmdm_core.config import DiTConfig, InterCMDMConfig
 from intercmdm_core.model.dit import DSCausalDiT
-from intercmdm_core.sampling.engine import StreamEngine, physical_cores
+from intercmdm_core.sampling.engine import StreamEngine, _can_onednn_fp32, physical_cores
 from intercmdm_core.model.masks import build_mask
 from intercmdm_core.sampling.rollout import RolloutState, rollout
 from intercmdm_core.sampling.sampler import Denoiser, SegmentSpec, sample_segment, uncond_text
@@ -309,7 +309,13 @@ def test_bench_cli_smoke(capsys, tmp_path):
     assert data["matmul_peak_measurements"] == 2           # measured again after the latency runs
     # the roofline used the refreshed peaks, the ones the report holds
     used = data["matmul_peak_1_thread"] if run["threads"]["chosen"] == 1 else peaks
-    assert run["roofline"]["fp32"]["peak_gflops"] == used["fp32_square_1024"]
+    # fp32: the better of the batched matmul and oneDNN's Linear (the engine's CPU path)
+    assert run["roofline"]["fp32"]["peak_gflops"] == max(used["fp32_square_1024"], used.get("fp32_onednn_square_1024", 0))
+    assert ("fp32_onednn_square_1024" in used) == _can_onednn_fp32()
+    if _can_onednn_fp32():                              # the batched matmul measured beside it
+        mm = run["fp32_matmul"]
+        assert mm["max_joint_diff_m"] < 1e-4 and set(mm["batched_total_s"]) == set(mm["onednn_total_s"])
+        assert mm["onednn_first_block_s"] == run["precisions"]["fp32"]["first_block_s"]
     roof = run["roofline"][run["default_precision"]]
     # the memory floor is steps x the engine's weight bytes / the measured bandwidth
     assert roof["first_block_memory_floor_s"] == pytest.approx(
@@ -411,6 +417,26 @@ def test_reduced_precisions_are_close_but_not_fp32(model, precision, tol):
     assert eng.weight_bytes() < (0.6 if precision == "fp16" else 0.4) * fp32
 
 
+def test_fp32_through_onednn_and_the_batched_matmul(model, monkeypatch):
+    """fp32 on the CPU runs oneDNN's Linear on per-person views of the stacks where the op works (no
+    copy of the weights); the batched matmul (onednn=False, the GPU's path) stays exact too."""
+    import intercmdm_core.sampling.engine as engine_mod
+    segs = [{"text": "a", "seconds": 1.6, "mask": "leader_follower", "delta": 4}, {"text": "b", "seconds": 0.8}]
+    ref, out, eng = both(model, segs)
+    assert eng.onednn == _can_onednn_fp32() and rel(out, ref) < TOL
+    if eng.onednn:
+        w = eng.stack[0][(0, 1)]["wqkv"]
+        assert isinstance(w, tuple) and len(w) == 2 and w[0].dtype == torch.float32
+        assert w[0].untyped_storage().data_ptr() == w[1].untyped_storage().data_ptr()   # views of one stack
+    _, out2, eng2 = both(model, segs, engine_kw={"onednn": False})
+    assert not eng2.onednn and isinstance(eng2.stack[0][(0, 1)]["wqkv"], torch.Tensor)
+    assert rel(out2, ref) < TOL and eng2.weight_bytes() == eng.weight_bytes()
+    monkeypatch.setattr(engine_mod, "_can_onednn_fp32", lambda: False)     # a build without the op
+    assert not StreamEngine(model, threads=1).onednn
+    with pytest.raises(ValueError, match="oneDNN fp32 path"):
+        StreamEngine(model, threads=1, precision="bf16", onednn=True)
+
+
 def test_int8_uses_torch_dynamic_quantization(model):
     eng = StreamEngine(model, threads=1, precision="int8")
     w = eng.stack[0][(0, 1)]["wqkv"]
@@ -483,14 +509,18 @@ def test_fp32_engine_shares_its_weights_with_the_model(tmp_path):
     eng = StreamEngine(m, threads=1)
     assert eng.shares_weights
     q = m.layers[0].persons[1].q.weight
-    assert q.untyped_storage().data_ptr() == eng.stack[0][(0, 1)]["wqkv"].untyped_storage().data_ptr()
+    wqkv = eng.stack[0][(0, 1)]["wqkv"]                # oneDNN's path: a tuple of per-person views
+    wqkv = wqkv[1] if isinstance(wqkv, tuple) else wqkv
+    assert q.untyped_storage().data_ptr() == wqkv.untyped_storage().data_ptr()
     assert all(torch.equal(v, state[k]) for k, v in m.state_dict().items())
     assert torch.equal(rollout(m, encode, tl, **KW).latents, before)
     assert rel(rollout(m, encode, tl, denoiser_factory=eng, **KW).latents, before) < TOL
     # weights loaded into the model later are the engine's too
     other = {k: v + 0.01 for k, v in state.items()}
     m.load_state_dict(other)
-    assert torch.equal(eng.stack[1][(0, 1)]["wf2"][0].t(), other["layers.1.persons.0.ffn.2.weight"])
+    wf2 = eng.stack[1][(0, 1)]["wf2"]
+    wf2 = wf2[0] if isinstance(wf2, tuple) else wf2[0].t()       # [dout, din] either way
+    assert torch.equal(wf2, other["layers.1.persons.0.ffn.2.weight"])
     # a pipeline that holds such a model still saves and reloads the same numbers
     pipe = InterCMDMPipeline.from_config(InterCMDMConfig.preset("tiny"), seed=0)
     ref = {k: v.clone() for k, v in pipe.dit.state_dict().items()}

@@ -15,12 +15,13 @@ includes it. Reported:
   measured matmul peaks per precision (fp32, bf16, int8 = torch's dynamic int8 Linear; fp16 on a GPU)
   at the physical cores and at one thread, and the memory read bandwidth;
 - the quality of every reduced precision on trained weights (the bundled demo checkpoint): max joint
-  difference vs fp32 on the same seed and the long-horizon B/NB (`trained_quality`);
+  difference vs fp32 on the same seed (the engine's output, clean-up off; the cleaned difference
+  beside it) and the long-horizon B/NB (`trained_quality`);
 - per preset: threads decided by measurement (1 vs the physical cores, `--threads auto`); every
   precision's latency runs, and the default precision = the fastest whose joints stay within 1 cm of
   fp32's (random weights and trained weights) and whose B/NB stays within 5 %;
 - first-block latency (text tokens precomputed; the text-encoder time for one caption beside it),
-  steady-state FPS (frames after the first block / time after it), totals for 90 and 300 frames;
+  steady-state FPS (frames after the second block / time after it), totals for 90 and 300 frames;
 - the roofline: first block against its memory floor (steps x the engine's weight bytes / bandwidth)
   and its compute floor (its FLOPs / the precision's peak); steady state as a share of that peak;
 - cached-vs-naive at 300 frames in the same process (naive = the uncached sampler), against the
@@ -151,10 +152,11 @@ def matmul_peak(threads: int, seconds: float = 0.6, device: str = "cpu") -> dict
     """Measured matmul peaks in GFLOP/s per precision -- a large square GEMM (`*_square_1024`) and the
     engine's steady-state shape (2 people x 60 rows x 512 -> 1536) -- and the memory read bandwidth
     (GB/s, a 256 MB reduction: what streaming the weights needs). int8 is torch's dynamic int8 Linear
-    (the engine's int8 format), activation quantization included."""
+    (the engine's int8 format), activation quantization included; fp32_onednn is oneDNN's fp32 Linear
+    (the engine's fp32 path on the CPU). `precision_peak` takes the better fp32 of the two."""
     import torch
 
-    from ..sampling.engine import _can_int8, _int8_linear
+    from ..sampling.engine import _can_int8, _can_onednn_fp32, _int8_linear
     torch.set_num_threads(threads)
     dev = torch.device(device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else None
@@ -165,6 +167,13 @@ def matmul_peak(threads: int, seconds: float = 0.6, device: str = "cpu") -> dict
         for label, (b, m, k, n) in shapes:
             x, w = torch.randn(b, m, k, dtype=dt, device=dev), torch.randn(b, k, n, dtype=dt, device=dev)
             out[f"{name}_{label}"] = round(_best_rate(lambda: torch.bmm(x, w), 2.0 * b * m * k * n, seconds, sync) / 1e9, 1)
+    if dev.type == "cpu" and _can_onednn_fp32():
+        # the engine's fp32 path: oneDNN's Linear on [dout, din] views (its BLAS can differ from bmm's)
+        lin = torch.ops.mkldnn._linear_pointwise
+        for label, (b, m, k, n) in shapes:
+            xs, ws = [torch.randn(m, k) for _ in range(b)], [torch.randn(k, n).t() for _ in range(b)]
+            out[f"fp32_onednn_{label}"] = round(_best_rate(lambda: [lin(x, w, None, "none", [], "") for x, w in zip(xs, ws)],
+                                                           2.0 * b * m * k * n, seconds) / 1e9, 1)
     if dev.type == "cpu" and _can_int8():
         for label, (b, m, k, n) in shapes:
             lins = [_int8_linear(torch.randn(k, n) / k ** 0.5, torch.zeros(n)) for _ in range(b)]
@@ -175,6 +184,14 @@ def matmul_peak(threads: int, seconds: float = 0.6, device: str = "cpu") -> dict
     out["memory_read_gbps"] = round(_best_rate(lambda: big.sum(), big.numel() * 4, min(seconds, 0.5), sync) / 1e9, 2)
     del big
     return out
+
+
+def precision_peak(peaks: dict, precision: str) -> float | None:
+    """The square-GEMM peak of a precision: for fp32 the better of the batched matmul and oneDNN's
+    Linear (the engine uses oneDNN's on the CPU; a ratio to the slower would flatter it)."""
+    vals = [peaks.get(f"{precision}_square_1024"), peaks.get(f"{precision}_onednn_square_1024")]
+    vals = [v for v in vals if v]
+    return max(vals) if vals else None
 
 
 def merge_peaks(a: dict, b: dict) -> dict:
@@ -389,8 +406,11 @@ LONG_TIMELINE = "presets/timelines/cmu_long.json"     # eight captions, 612 fram
 def trained_quality(a, precisions: list) -> dict:
     """The quality cost of each reduced precision on TRAINED weights (the bundled demo checkpoint; the
     bench's random weights hide how much a trained model amplifies rounding): max joint difference vs
-    fp32 on the same seed over the first block and over 96 frames, and the long-horizon B/NB of a
-    latent rollout of presets/timelines/cmu_long.json (within 5 % of fp32's to pass)."""
+    fp32 on the same seed over the first block and over 96 frames of the engine's own output (the
+    clean-up pass off: its contact and separation decisions are thresholds, and a millimetre upstream
+    can flip one and move a joint by centimetres, whatever made the millimetre; the cleaned difference
+    is reported beside it), and the long-horizon B/NB of a latent rollout of
+    presets/timelines/cmu_long.json as a user gets it (within 5 % of fp32's to pass)."""
     import torch
 
     from ..pipeline import InterCMDMPipeline
@@ -423,15 +443,17 @@ def _trained_runs(pipe, precisions, tl, long_tl, steps, out, ref):
     from ..eval.metrics import bnb_ratio
     for p in precisions:
         eng = pipe.engine(p)
-        j = pipe.generate(tl, steps=steps, seed=0, engine=eng, start_candidates=1).joints
+        j = pipe.generate(tl, steps=steps, seed=0, engine=eng, start_candidates=1, cleanup=False).joints
+        jc = pipe.generate(tl, steps=steps, seed=0, engine=eng, start_candidates=1).joints
         lm = pipe.generate(long_tl, steps=steps, seed=0, engine=eng, start_candidates=1)
         row = {"bnb_ratio": round(float(bnb_ratio(lm.joints, lm.boundaries)), 4)}
         if p == "fp32":
-            ref.update(j=j, bnb=row["bnb_ratio"])
+            ref.update(j=j, jc=jc, bnb=row["bnb_ratio"])
         else:
             d = np.abs(j - ref["j"]).max(axis=(0, 2, 3))
             row["max_joint_diff_first_block_m"] = round(float(d[:12].max()), 5)
             row["max_joint_diff_vs_fp32_m"] = round(float(d.max()), 5)
+            row["max_joint_diff_vs_fp32_cleaned_m"] = round(float(np.abs(jc - ref["jc"]).max()), 5)
             row["bnb_change"] = round(row["bnb_ratio"] / ref["bnb"] - 1.0, 4)
             row["passes_quality"] = bool(row["max_joint_diff_vs_fp32_m"] <= QUALITY_M and abs(row["bnb_change"]) <= 0.05)
         out[p] = row
@@ -473,7 +495,7 @@ def roofline(run: dict, weight_bytes: int, peaks: dict, precision: str, steps: i
     compute floor is its FLOPs / the precision's square-GEMM peak. Steady state (after the second
     block, as `timed_generate`'s steady_fps): its FLOPs / peak."""
     bw = peaks.get("memory_read_gbps")
-    peak = peaks.get(f"{precision}_square_1024")
+    peak = precision_peak(peaks, precision)
     out = {"precision": precision, "weight_mb": round(weight_bytes / 2 ** 20, 1), "passes": steps,
            "bandwidth_gbps": bw, "peak_gflops": peak}
     if bw:
@@ -646,6 +668,24 @@ def bench_preset(name: str, a) -> dict:
             "second_block_s": main_run["second_block_s"],
             "pyramid_second_block_s": pyr[lat_frames[-1]]["second_block_s"],
             "max_joint_diff_m": max(float(np.abs(pyr[fr]["joints"] - joints[best_label, fr]).max())
+                                    for fr in lat_frames)}
+
+    # -- fp32's matmul: oneDNN's Linear on views (the engine's CPU default) against the batched one --
+    if engines["fp32"].onednn:
+        _log(f"  {name}: {'/'.join(map(str, lat_frames))} frames, cached fp32, the batched matmul")
+        bat = StreamEngine(pipe.dit, precision="fp32", threads=threads, share_weights=False, onednn=False)
+        pipe.generate(_timeline(24, None), steps=min(steps, 4), engine=bat, start_candidates=1)
+        runs = {fr: timed_generate(pipe, _timeline(fr, None), steps=steps, engine=bat, repeat=a.repeat)
+                for fr in lat_frames}
+        del bat
+        res["fp32_matmul"] = {
+            "onednn_first_block_s": res["precisions"]["fp32"]["first_block_s"],
+            "batched_first_block_s": min(r["first_block_s"] for r in runs.values()),
+            "onednn_total_s": {str(fr): res["runs"][f"cached_fp32_{fr}"]["total_s"] for fr in lat_frames},
+            "batched_total_s": {str(fr): r["total_s"] for fr, r in runs.items()},
+            "onednn_steady_fps": res["precisions"]["fp32"]["steady_fps"],
+            "batched_steady_fps": runs[lat_frames[-1]]["steady_fps"],
+            "max_joint_diff_m": max(float(np.abs(runs[fr]["joints"] - joints["fp32", fr]).max())
                                     for fr in lat_frames)}
 
     # -- timeline length and caption density: in a fresh process that holds only the chosen engine,
@@ -897,7 +937,7 @@ def cmd_bench(argv):
         _log(f"bench {name} ...")
         r = bench_preset(name, a)
         r["targets"] = targets(r, report["machine"]) if name == "base" else {}
-        peak = (a.peaks_1 if r["threads"]["chosen"] == 1 else a.peaks).get(f"{r['default_precision']}_square_1024")
+        peak = precision_peak(a.peaks_1 if r["threads"]["chosen"] == 1 else a.peaks, r["default_precision"])
         r["gflops_vs_peak"] = round(r["gflops"] / peak, 3) if peak else None
         report["configs"].append(r)
     report["machine"]["loadavg_end"] = list(os.getloadavg())

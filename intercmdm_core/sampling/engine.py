@@ -48,7 +48,9 @@ Options: `precision` is the format of the stacked matmul weights (norms, softmax
 and the residual stream stay fp32): "fp32" (exact, default), "bf16" (bf16 matmuls with fp32
 accumulation, oneDNN-prepacked on the CPU: fast with AMX / AVX-512-BF16), "fp16" (GPUs), "int8"
 (CPU: PyTorch's dynamic quantization, `torch.ao.quantization.quantize_dynamic`, int8 weights per
-output channel, activations quantized per call); `bf16=True` is the old spelling of "bf16". On a GPU
+output channel, activations quantized per call); `bf16=True` is the old spelling of "bf16". fp32 on
+the CPU runs oneDNN's Linear per person on views of the stacks (`onednn`, on where the op works:
+1.6-2.5x the batched matmul's speed on a Zen 5 EPYC, whose MKL runs AVX2 kernels). On a GPU
 bf16 / fp16 run one batched matmul for both people (no prepacking); that code is tested on the CPU.
 The measured quality cost of each format is in docs/ENGINE.md. (`torch.compile` of the layer pieces
 was measured and dropped: no gain over the prepacked bf16 path beyond the noise, and a ~30 s first
@@ -114,7 +116,7 @@ class StreamEngine:
     """Cached denoisers for the pyramid sampler. Pass the engine itself as `denoiser_factory`."""
 
     def __init__(self, model, *, bf16: bool = False, precision: str | None = None, threads: int | None = None,
-                 finality: str = "exact", share_weights: bool = True):
+                 finality: str = "exact", share_weights: bool = True, onednn: bool | None = None):
         if finality not in ("exact", "clean"):
             raise ValueError(f"finality: must be 'exact' or 'clean', got {finality!r}")
         precision = precision or ("bf16" if bf16 else "fp32")
@@ -146,6 +148,15 @@ class StreamEngine:
         # the batched bf16 matmul); fp32 / fp16: the stacked weights and one batched matmul for both
         # people; int8: one dynamic-quantized Linear per person (weights int8 per output channel)
         self.prepacked = bool(self.bf16 and self.device.type == "cpu" and _can_prepack())
+        # fp32 on the CPU: oneDNN's Linear on per-person views of the stacks (no copy, the same fp32
+        # math, another summation order) instead of the batched matmul, whose BLAS can be far from the
+        # CPU's vector width (MKL on AMD runs AVX2 kernels: 1.6-2.5x slower than oneDNN's AVX-512 ones
+        # at the engine's shapes on a Zen 5 EPYC; 20-30 % at 6-30 rows on a Zen 3). onednn=False keeps
+        # the batched matmul (the GPU's path)
+        if onednn and (precision != "fp32" or self.device.type != "cpu"):
+            raise ValueError("onednn: the oneDNN fp32 path is for precision 'fp32' on the CPU")
+        self.onednn = bool(precision == "fp32" and self.device.type == "cpu"
+                           and (onednn if onednn is not None else True) and _can_onednn_fp32())
         # fp32 over an fp32 model: the model's matmul weights become views of the stacks (one copy)
         share = precision == "fp32" and share_weights and model.layers[0].persons[0].q.weight.dtype == torch.float32
         with torch.no_grad():
@@ -162,6 +173,8 @@ class StreamEngine:
                 if share:
                     _share(layer, W)
                     return_freed_memory()
+                if self.onednn:
+                    W = _onednn_views(W)
                 stacks.append(W)
             self.stack = [_views(W) for W in stacks]
         self.shares_weights = share
@@ -296,8 +309,9 @@ def _pad(rows: list[int], n: int) -> list[int]:
 
 def _mm(x, w, b, cdt):
     """x [P, nb, T, din] @ w + b, the matmul in dtype cdt, result fp32. w is either stacked
-    [P, din, dout] (one batched matmul, bias [P, 1, dout]), a tuple of P oneDNN-prepacked weights
-    (one prepacked Linear per person, bias a tuple of [dout]) or a tuple of P dynamic int8 Linears
+    [P, din, dout] (one batched matmul, bias [P, 1, dout]), a tuple of P oneDNN weights (prepacked
+    bf16 or fp32 [dout, din] views; one oneDNN Linear per person, bias a tuple of [dout]) or a tuple
+    of P dynamic int8 Linears
     (torch.ao; the bias lives inside, b is a tuple of None)."""
     P, nb, t, din = x.shape
     x2 = x.reshape(P, nb * t, din)
@@ -365,6 +379,28 @@ def _can_prepack() -> bool:
         return bool(torch.allclose(y.float(), F.linear(x, w, b).float(), atol=0.05, rtol=0.02))
     except Exception:  # op missing in this build, or oneDNN refuses the CPU
         return False
+
+
+def _can_onednn_fp32() -> bool:
+    """Whether oneDNN's Linear runs fp32 on strided weight views here, to fp32 accuracy."""
+    try:
+        g = torch.Generator().manual_seed(0)
+        w, b, x = torch.randn(16, 24, generator=g), torch.randn(24, generator=g), torch.randn(5, 16, generator=g)
+        y = torch.ops.mkldnn._linear_pointwise(x, w.t(), b, "none", [], "")
+        return bool(y.dtype == torch.float32 and torch.allclose(y, torch.addmm(b, x, w), atol=1e-5, rtol=1e-5))
+    except Exception:  # op missing in this build, or oneDNN refuses the CPU
+        return False
+
+
+def _onednn_views(W: dict) -> dict:
+    """Stacked fp32 matmul weights [P, din, dout] -> per-person [dout, din] views (tuples) for oneDNN's
+    Linear, biases -> per-person [dout] views; the same storage (the model's too where it shares)."""
+    for name in list(W):
+        if name.startswith("w"):
+            w, b = W[name], W["b" + name[1:]]
+            W[name] = tuple(w[p].t() for p in range(w.shape[0]))
+            W["b" + name[1:]] = tuple(b[p, 0] for p in range(b.shape[0]))
+    return W
 
 
 def _prepack(W: dict, rows_hint: int = 64) -> dict:
