@@ -338,6 +338,12 @@ def test_bench_cli_smoke(capsys, tmp_path):
     limit = 1e-4 if run["default_precision"] == "fp32" else run["quality_limit_m"]
     assert alone["max_joint_diff_m"] < limit and set(alone["pyramid_total_s"]) == set(alone["total_s"])
     assert alone["first_block_s"] == run["first_block_s"] and alone["pyramid_first_block_s"] > 0
+    # playback start: no earlier than the first block (its start frame is 0), for both orders
+    for key in ("playback_start_s", "pyramid_playback_start_s"):
+        assert set(alone[key]) == set(alone["total_s"])
+    for label, r in run["runs"].items():
+        if "playback_start_s" in r:
+            assert r["first_block_s"] - 1e-3 <= r["playback_start_s"] <= r["total_s"] + 1e-3, label
     # steady: the frames after the second block over the time after it
     r48 = run["runs"]["cached_fp32_48"]
     assert r48["second_block_s"] > r48["first_block_s"]

@@ -45,6 +45,7 @@ import resource
 import sys
 import time
 
+from ..config import FPS
 from ..resources import PRESETS_DIR
 from .main import command
 
@@ -284,7 +285,9 @@ def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1, start_can
     (for the engine) its FLOP count at the first and second blocks and in all, forwards, slides,
     segments. steady_fps: the frames after the second block over the time after it, the rate once
     the start-up is done whatever its order (with the first block alone the pyramid's first forwards
-    come after the first block; `steady_fps_after_first_block` is the rate after the first block)."""
+    come after the first block; `steady_fps_after_first_block` is the rate after the first block).
+    playback_start_s: the earliest start of real-time playback (30 fps) that never waits for a block,
+    max over blocks of (ready time - start frame / 30): what a user watching the stream waits."""
     import torch
     cuda = pipe.device.type == "cuda"
     best = None
@@ -292,8 +295,10 @@ def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1, start_can
         first, second = [None, 0.0], [None, 0.0]
         peak = [rss_mb()]
         t0 = [0.0]
+        lead = [0.0]         # playback_start_s: the latest (ready time - the block's play time)
 
-        def on_block(_f, _j):
+        def on_block(start_frame, _j):
+            lead[0] = max(lead[0], time.perf_counter() - t0[0] - start_frame / FPS)
             for mark in (first, second):
                 if mark[0] is None:
                     mark[0] = time.perf_counter() - t0[0]
@@ -323,6 +328,7 @@ def timed_generate(pipe, timeline, *, steps, engine, seed=0, repeat=1, start_can
              "steady_fps": round((frames - 2 * bf) / max(1e-9, total - second[0]), 2) if frames > 2 * bf else None,
              "steady_fps_after_first_block": (round((frames - bf) / max(1e-9, total - first[0]), 2)
                                               if frames > bf else None),
+             "playback_start_s": round(lead[0], 4),
              "fps": round(frames / total, 2), "ms_per_frame": round(1000 * total / frames, 3),
              "cpu_ms_per_frame": round(1000 * cpu / frames, 3), "peak_rss_mb": round(peak[0], 1)}
         if cuda:
@@ -667,6 +673,9 @@ def bench_preset(name: str, a) -> dict:
             "pyramid_steady_fps_after_first_block": pyr[lat_frames[-1]]["steady_fps_after_first_block"],
             "second_block_s": main_run["second_block_s"],
             "pyramid_second_block_s": pyr[lat_frames[-1]]["second_block_s"],
+            "playback_start_s": {str(fr): res["runs"][f"cached_{best_label}_{fr}"]["playback_start_s"]
+                                 for fr in lat_frames},
+            "pyramid_playback_start_s": {str(fr): r["playback_start_s"] for fr, r in pyr.items()},
             "max_joint_diff_m": max(float(np.abs(pyr[fr]["joints"] - joints[best_label, fr]).max())
                                     for fr in lat_frames)}
 
@@ -851,8 +860,14 @@ def table(report: dict) -> str:
                          f"{fa['pyramid_total_s']}; second block {fa['second_block_s']} against "
                          f"{fa['pyramid_second_block_s']} s; steady {fa['steady_fps']} against "
                          f"{fa['pyramid_steady_fps']} FPS (after the first block: {fa['steady_fps_after_first_block']} "
-                         f"against {fa['pyramid_steady_fps_after_first_block']}); "
+                         f"against {fa['pyramid_steady_fps_after_first_block']}); playback start "
+                         f"{fa['playback_start_s']} against {fa['pyramid_playback_start_s']} s; "
                          f"max joint difference {fa['max_joint_diff_m']} m")
+        if "fp32_matmul" in r:
+            mm = r["fp32_matmul"]
+            lines.append(f"fp32 matmul: oneDNN's Linear totals {mm['onednn_total_s']}, steady {mm['onednn_steady_fps']} "
+                         f"FPS against the batched matmul's {mm['batched_total_s']}, {mm['batched_steady_fps']} FPS; "
+                         f"max joint difference {mm['max_joint_diff_m']:.1e} m")
         if "scaling" in r:
             for f, v in r["scaling"].items():
                 lines.append(f"  {f:>5s} frames, {v['captions']} captions: {v['ms_per_frame']:.2f} ms/frame "
