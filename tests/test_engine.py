@@ -323,7 +323,8 @@ def test_bench_cli_smoke(capsys, tmp_path):
     assert run["precisions"][run["default_precision"]]["passes_quality"]
     tq = data["quality_trained"]                        # the demo checkpoint: trained weights
     assert "skipped" in tq or (tq["fp32"]["bnb_ratio"] > 0 and all(
-        "passes_quality" in tq[p] for p in run["precisions"] if p != "fp32"))
+        "passes_quality" in tq[p] and "max_joint_diff_vs_fp32_cleaned_m" in tq[p]
+        for p in run["precisions"] if p != "fp32"))
     assert run["threads"]["chosen"] in (1, physical_cores())
     dens = run["caption_density"]["runs"]
     assert [v["captions"] for v in dens.values()] == [1, 2, 5]
@@ -349,6 +350,39 @@ def test_bench_cli_smoke(capsys, tmp_path):
     assert r48["second_block_s"] > r48["first_block_s"]
     assert r48["steady_fps"] == pytest.approx((r48["frames"] - 24) / (r48["total_s"] - r48["second_block_s"]),
                                               rel=0.01)
+
+
+def test_trained_quality_gates_on_the_engines_own_output(monkeypatch):
+    """The reduced-precision gate reads the engine's output with the clean-up pass off (its thresholds
+    turn any millimetre into centimetres) and reports the cleaned difference beside it: here the
+    cleaned bf16 take is moved by 0.5 m, which only the cleaned figure may see."""
+    import numpy as np
+    from intercmdm_core.cli.bench import LONG_TIMELINE, _timeline, _trained_runs
+    from intercmdm_core.pipeline import InterCMDMPipeline
+    from intercmdm_core.resources import PRESETS_DIR
+    from intercmdm_core.timeline import Timeline, load_timeline
+    pipe = InterCMDMPipeline.from_config(InterCMDMConfig.preset("tiny"), seed=0)
+    tl = _timeline(24, None)
+    long_tl = Timeline(load_timeline(PRESETS_DIR.parent / LONG_TIMELINE).segments[:2])   # as --quick
+    generate, calls = pipe.generate, []
+
+    def shifted(timeline, **kw):
+        motion = generate(timeline, **kw)
+        calls.append((timeline is tl, kw["engine"].precision, kw.get("cleanup")))
+        if timeline is tl and kw["engine"].precision == "bf16" and kw.get("cleanup") is not False:
+            motion.joints = motion.joints + 0.5
+        return motion
+
+    monkeypatch.setattr(pipe, "generate", shifted)
+    out, ref = {}, {}
+    _trained_runs(pipe, ["fp32", "bf16"], tl, long_tl, 3, out, ref)
+    row = out["bf16"]
+    assert row["max_joint_diff_vs_fp32_m"] < 0.05 and row["passes_quality"]
+    assert abs(row["max_joint_diff_vs_fp32_cleaned_m"] - 0.5) < 0.05
+    # each precision: the short take raw and cleaned, the long timeline as a user gets it (cleaned)
+    want = [(True, p, False) for p in ("fp32", "bf16")] + [(short, p, None) for short in (True, False)
+                                                             for p in ("fp32", "bf16")]
+    assert sorted(map(repr, calls)) == sorted(map(repr, want))
 
 
 def test_merge_peaks_keeps_the_better_measurement():
