@@ -156,7 +156,7 @@ class StreamEngine:
         if onednn and (precision != "fp32" or self.device.type != "cpu"):
             raise ValueError("onednn: the oneDNN fp32 path is for precision 'fp32' on the CPU")
         self.onednn = bool(precision == "fp32" and self.device.type == "cpu"
-                           and (onednn if onednn is not None else True) and _can_onednn_fp32())
+                           and onednn is not False and _can_onednn_fp32())
         # fp32 over an fp32 model: the model's matmul weights become views of the stacks (one copy)
         share = precision == "fp32" and share_weights and model.layers[0].persons[0].q.weight.dtype == torch.float32
         with torch.no_grad():
@@ -357,14 +357,20 @@ def _can_int8() -> bool:
         return False
 
 
-def _quantize(W: dict) -> dict:
-    """Stacked fp32 matmul weights -> per-person dynamic int8 Linears (tuples), in place."""
+def _per_person(W: dict, convert) -> dict:
+    """Each stacked matmul weight w [P, din, dout] and its bias b [P, 1, dout] -> tuples of P
+    per-person (weight, bias) = convert(w[p], b[p]), in place (the tuple form `_mm` runs per person)."""
     for name in list(W):
         if name.startswith("w"):
             w, b = W[name], W["b" + name[1:]]
-            W[name] = tuple(_int8_linear(w[p], b[p]) for p in range(w.shape[0]))
-            W["b" + name[1:]] = tuple(None for _ in range(w.shape[0]))
+            pairs = [convert(w[p], b[p]) for p in range(w.shape[0])]
+            W[name], W["b" + name[1:]] = tuple(q for q, _ in pairs), tuple(c for _, c in pairs)
     return W
+
+
+def _quantize(W: dict) -> dict:
+    """Stacked fp32 matmul weights -> per-person dynamic int8 Linears (tuples; the bias lives inside)."""
+    return _per_person(W, lambda w, b: (_int8_linear(w, b), None))
 
 
 def _can_prepack() -> bool:
@@ -395,23 +401,13 @@ def _can_onednn_fp32() -> bool:
 def _onednn_views(W: dict) -> dict:
     """Stacked fp32 matmul weights [P, din, dout] -> per-person [dout, din] views (tuples) for oneDNN's
     Linear, biases -> per-person [dout] views; the same storage (the model's too where it shares)."""
-    for name in list(W):
-        if name.startswith("w"):
-            w, b = W[name], W["b" + name[1:]]
-            W[name] = tuple(w[p].t() for p in range(w.shape[0]))
-            W["b" + name[1:]] = tuple(b[p, 0] for p in range(b.shape[0]))
-    return W
+    return _per_person(W, lambda w, b: (w.t(), b[0]))
 
 
 def _prepack(W: dict, rows_hint: int = 64) -> dict:
     """Stacked bf16 matmul weights -> per-person prepacked oneDNN weights (tuples), in place."""
-    mk = torch.ops.mkldnn
-    for name in list(W):
-        if name.startswith("w"):
-            w, b = W[name], W["b" + name[1:]]
-            W[name] = tuple(mk._reorder_linear_weight(w[p].t().contiguous(), rows_hint) for p in range(w.shape[0]))
-            W["b" + name[1:]] = tuple(b[p, 0].contiguous() for p in range(b.shape[0]))
-    return W
+    reorder = torch.ops.mkldnn._reorder_linear_weight
+    return _per_person(W, lambda w, b: (reorder(w.t().contiguous(), rows_hint), b[0].contiguous()))
 
 
 def _rms(x, w, eps: float):
