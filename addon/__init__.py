@@ -392,7 +392,7 @@ def draw_preferences(prefs, context) -> None:
     box.operator("intercmdm.check_python", icon="VIEWZOOM")
 
     box = layout.box()
-    box.label(text="Install dependencies (torch, numpy, safetensors, tqdm, transformers)", icon="IMPORT")
+    box.label(text="Install dependencies (torch, numpy, safetensors, tqdm, tokenizers, MiniLM)", icon="IMPORT")
     box.label(text=f"Into: {deps.deps_dir()}")
     box.prop(prefs, "torch_index_url")
     box.prop(prefs, "pip_find_links")

@@ -15,13 +15,17 @@ _INSTALLER: deps.Installer | None = None
 
 
 class INTERCMDM_OT_install_dependencies(Operator):
-    """pip-install torch, numpy, safetensors, tqdm and transformers into the extension's own folder"""
+    """pip-install torch, numpy, safetensors, tqdm, tokenizers and the demo model's text encoder into the extension's own folder"""
     bl_idname = "intercmdm.install_dependencies"
     bl_label = "Install Dependencies"
     bl_options = {"REGISTER"}
 
     packages: StringProperty(name="Packages", default="", options={"SKIP_SAVE"},
                              description="Space-separated packages (empty: " + " ".join(deps.PACKAGES) + ")")
+    packages_no_deps: StringProperty(name="Packages without dependencies", default="", options={"SKIP_SAVE"},
+                                     description="Space-separated packages installed afterwards without their "
+                                     "dependencies (empty: " + " ".join(deps.NO_DEPS_PACKAGES) + " when Packages is "
+                                     "empty too, else none)")
 
     _timer = None
 
@@ -47,9 +51,10 @@ class INTERCMDM_OT_install_dependencies(Operator):
             return {"CANCELLED"}
         target = deps.deps_dir(create=True)
         packages = self.packages.split() or list(deps.PACKAGES)
+        no_deps = self.packages_no_deps.split() or ([] if self.packages.split() else list(deps.NO_DEPS_PACKAGES))
         _INSTALLER = deps.Installer(deps.blender_python(), target, packages=packages,
                                     index_url=getattr(prefs, "torch_index_url", "") if prefs else "",
-                                    find_links=find_links).start()
+                                    find_links=find_links, no_deps_packages=no_deps).start()
         rt.installing = True
         rt.install_status = f"Installing into {target}..."
         if bpy.app.background or context.window is None:

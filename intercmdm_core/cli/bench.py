@@ -241,7 +241,7 @@ def _text_encoder(cfg, quick: bool):
                 return DistilBertEncoder.random_for_tests(max_tokens=cfg.text.max_tokens), "distilbert (random weights)"
             if cfg.text.kind == "minilm":
                 return MiniLMEncoder(max_tokens=cfg.text.max_tokens), "minilm"
-        except Exception as exc:  # transformers / model files missing
+        except Exception as exc:  # tokenizers / model files missing
             _log(f"  text encoder {cfg.text.kind} unavailable ({exc}); using the random encoder")
     return RandomTextEncoder(dim=cfg.text.dim, max_tokens=cfg.text.max_tokens), "random"
 
