@@ -141,10 +141,11 @@ class INTERCMDM_PG_scene(PropertyGroup):
     segments: CollectionProperty(type=INTERCMDM_PG_segment, name="Segments")
     segment_index: IntProperty(name="Active segment", default=0, min=0)
 
-    steps: IntProperty(name="Steps", description="Denoising steps per block (20: the paper's timing, and better "
-                       "than 50 on the bundled model; 50: the paper's tables)", default=20, min=1, max=500, soft_max=100)
-    cfg_scale: FloatProperty(name="CFG scale", description="Classifier-free guidance scale (1: none)",
-                             default=2.0, min=0.0, soft_max=6.0, max=20.0)
+    steps: IntProperty(name="Steps", description="Denoising steps per block (10: the bundled model's setting, "
+                       "which followed the captions better than 20 or 50 there, at half the time of 20; 20: the "
+                       "paper's timing; 50: the paper's tables)", default=10, min=1, max=500, soft_max=100)
+    cfg_scale: FloatProperty(name="CFG scale", description="Classifier-free guidance scale (1: none; 2.5: the "
+                             "bundled model's setting, with 10 steps)", default=2.5, min=0.0, soft_max=6.0, max=20.0)
     seed: IntProperty(name="Seed", description="Random seed of the noise", default=0, min=0)
     start_candidates: IntProperty(name="Draws", default=8, min=1, max=16,
                                   description="Each segment (of a new take or an Extend) is drawn up to this "

@@ -24,6 +24,7 @@ from .config import InterCMDMConfig
 BUNDLED_DEMO = Path(__file__).resolve().parent / "checkpoints" / "demo"
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
+TUNABLE = ("sampler",)   # config.json sections that may differ from the weights file's stored config
 
 
 class CheckpointError(ValueError):
@@ -107,8 +108,14 @@ def load_checkpoint(path: str | Path | None) -> tuple[InterCMDMConfig, dict[str,
         raise CheckpointError(f"{wfile}: truncated ({size} bytes, the header promises {8 + n + end})")
     meta = header.get("__metadata__", {}) or {}
     if "intercmdm_config" in meta:
-        if InterCMDMConfig.from_json(meta["intercmdm_config"]).to_dict() != config.to_dict():
-            raise CheckpointError(f"{folder}: {CONFIG} does not match the config stored in {WEIGHTS}")
+        # the weights' own config guards against a config.json of another model; the sampler's
+        # settings (steps, CFG scale, window, draws) are defaults of inference, not of the weights,
+        # and config.json may retune them without rewriting the weights file
+        stored = InterCMDMConfig.from_json(meta["intercmdm_config"]).to_dict()
+        if {k: v for k, v in stored.items() if k not in TUNABLE} != \
+                {k: v for k, v in config.to_dict().items() if k not in TUNABLE}:
+            raise CheckpointError(f"{folder}: {CONFIG} does not match the config stored in {WEIGHTS} "
+                                  f"(outside its {', '.join(TUNABLE)} section)")
     try:
         tensors = load_file(str(wfile))
     except Exception as exc:  # safetensors raises its own error types

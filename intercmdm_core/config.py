@@ -138,7 +138,8 @@ class SamplerConfig:
 
     @classmethod
     def demo(cls) -> "SamplerConfig":
-        return cls(steps=20, cfg_scale=2.0)
+        # the bundled model's settings, chosen on 36 caption seeds (its model card, "Sampler settings")
+        return cls(steps=10, cfg_scale=2.5)
 
     @classmethod
     def tiny(cls) -> "SamplerConfig":

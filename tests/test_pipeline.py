@@ -89,6 +89,14 @@ def test_checkpoint_errors_name_the_file(tiny_ckpt, tmp_path):
     (mismatch / "config.json").write_text(json.dumps(payload))
     with pytest.raises(CheckpointError, match="does not match"):
         InterCMDMPipeline.from_checkpoint(mismatch)
+    # the sampler's settings are inference defaults: config.json may retune them, the weights unchanged
+    retuned = _copy(tiny_ckpt, tmp_path / "retuned")
+    payload = json.loads((retuned / "config.json").read_text())
+    payload["config"]["sampler"]["steps"] += 3
+    payload["config"]["sampler"]["cfg_scale"] = 1.25
+    (retuned / "config.json").write_text(json.dumps(payload))
+    sc = InterCMDMPipeline.from_checkpoint(retuned).config.sampler
+    assert (sc.steps, sc.cfg_scale) == (payload["config"]["sampler"]["steps"], 1.25)
     nocfg = _copy(tiny_ckpt, tmp_path / "nocfg")
     (nocfg / "config.json").unlink()
     with pytest.raises(CheckpointError, match="missing config.json"):
