@@ -423,3 +423,24 @@ def test_real_cmu_pairs_barely_move(shared_data):
         s = PH.physics_stats(out)
         assert s["limb_length_variation_max"] < 1e-6 and s["joint_in_torso_share"] == 0.0
     assert np.mean(changes) < 0.01 and max(changes) < 0.012          # centimetres on good motion
+
+
+def test_eval_shift_reaches_the_sampler(open_pipe, tmp_path, capsys):
+    """--shift (sampler.shift, the flow schedule's time shift) changes the take of a model whose
+    velocity depends on t (random weights: the default init closes every gate, and a zero velocity
+    would give the same take on any schedule); a bad value is a usage error."""
+    from intercmdm_core.cli.main import main
+    ck = tmp_path / "open"
+    open_pipe.save(ck)
+    tl = tmp_path / "tl.json"
+    tl.write_text(json.dumps(TL))
+    runs = {}
+    for shift in (None, "3"):
+        argv = ["eval", "physics", "--generate", "--timeline", str(tl), "--seeds", "1", "--no-cleanup",
+                "--start-candidates", "1", "--checkpoint", str(ck)] + (["--shift", shift] if shift else [])
+        assert main(argv) == 0
+        runs[shift] = json.loads(capsys.readouterr().out)
+    assert runs[None]["shift"] == 1.0 and runs["3"]["shift"] == 3.0
+    assert runs["3"]["takes"][0]["jitter_m_s2"] != pytest.approx(runs[None]["takes"][0]["jitter_m_s2"], rel=1e-4)
+    with pytest.raises(SystemExit):
+        main(["eval", "captions", "--shift", "0", "--checkpoint", str(ck)])

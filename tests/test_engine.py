@@ -328,6 +328,12 @@ def test_bench_cli_smoke(capsys, tmp_path):
     assert run["threads"]["chosen"] in (1, physical_cores())
     dens = run["caption_density"]["runs"]
     assert [v["captions"] for v in dens.values()] == [1, 2, 5]
+    sc, first = run["scaling"], min(run["scaling"], key=int)
+    assert run["scaling_spread_per_forward"][first] == 0.0
+    for k, v in sc.items():                             # per forward: total / forwards, against the shortest
+        assert run["scaling_spread_per_forward"][k] == pytest.approx(
+            (v["total_s"] / v["forwards"]) / (sc[first]["total_s"] / sc[first]["forwards"]) - 1, abs=2e-3)
+        assert run["scaling_forwards_per_block"][k] == pytest.approx(v["forwards"] * run["block_frames"] / int(k), abs=0.01)
     assert [v["segments"] for v in dens.values()] == [1, 2, 5]       # one fresh cache per caption
     sel = run["start_selection"]                        # a new take's start selection, forced scores
     assert sel["blocks_scored"] == 4 and sel["frames"] == run["runs"]["cached_fp32_48"]["frames"]

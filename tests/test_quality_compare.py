@@ -39,6 +39,9 @@ def test_the_jobs_cover_every_evaluation(bench_script, tmp_path):
     cfg = dict(m.jobs(ck, ["captions", "recon"], tmp_path, sampler={"b": ["--cfg", "3.0"]}))
     assert cfg["b/caps_raw_0.json"][-2:] == ["--cfg", "3.0"] and "--cfg" not in cfg["a/caps_raw_0.json"]
     assert "--cfg" not in cfg["b/recon.json"]                     # the VAE round trip does not sample
+    sh = dict(m.jobs(ck, ["captions", "long"], tmp_path, sampler={"a": ["--shift", "2.0"]}))
+    assert sh["a/caps_clean_0.json"][-2:] == ["--shift", "2.0"] and sh["a/long_0.json"][-2:] == ["--shift", "2.0"]
+    assert "--shift" not in sh["b/long_0.json"]
 
 
 def test_runs_through_the_cli_resumes_and_reports_failures(bench_script, tmp_path):

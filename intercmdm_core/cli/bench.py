@@ -705,6 +705,14 @@ def bench_preset(name: str, a) -> dict:
         res["scaling"], res["caption_density"] = child["scaling"], child["caption_density"]
         base = res["scaling"][str(scale_frames[0])]["ms_per_frame"]
         res["scaling_spread"] = {k: round(v["ms_per_frame"] / base - 1.0, 3) for k, v in res["scaling"].items()}
+        # the same per forward: a short take pays the pyramid's fill and drain over fewer blocks (more
+        # forwards per frame), so its per-frame cost is higher though no forward costs more
+        per_fwd = {k: v["total_s"] / v["forwards"] for k, v in res["scaling"].items() if v.get("forwards")}
+        if str(scale_frames[0]) in per_fwd:
+            f0 = per_fwd[str(scale_frames[0])]
+            res["scaling_spread_per_forward"] = {k: round(v / f0 - 1.0, 3) for k, v in per_fwd.items()}
+            res["scaling_forwards_per_block"] = {
+                k: round(v["forwards"] * res["block_frames"] / int(k), 2) for k, v in res["scaling"].items()}
         res["caption_change_s"] = child["caption_change_s"]
     res["peak_rss_process_mb"] = round(peak_rss_mb(), 1)
     # the deployment figure: the peak of the one-engine process, else this (multi-engine) process's
@@ -873,7 +881,9 @@ def table(report: dict) -> str:
                 lines.append(f"  {f:>5s} frames, {v['captions']} captions: {v['ms_per_frame']:.2f} ms/frame "
                              f"(cpu {v['cpu_ms_per_frame']:.2f}), {v['slides']} slides, peak RSS "
                              f"{v['peak_rss_mb']:.0f} MB, cache {v['cache_mb_peak']:.1f} MB")
-            lines.append(f"  per-frame spread vs the shortest (equal caption density): {r['scaling_spread']}")
+            lines.append(f"  per-frame spread vs the shortest (equal caption density): {r['scaling_spread']}; "
+                         f"per forward {r.get('scaling_spread_per_forward')}, forwards per block "
+                         f"{r.get('scaling_forwards_per_block')}")
             cd = r["caption_density"]
             lines.append(f"  caption density at {cd['frames']} frames: " + ", ".join(
                 f"{n} captions {v['ms_per_frame']:.2f} ms/frame" for n, v in cd["runs"].items())

@@ -658,6 +658,26 @@ def _set_window_hop(pipe, hop) -> None:
         pipe.config.validate()
 
 
+def _positive_float(text: str) -> float:
+    v = float(text)
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return v
+
+
+def _set_shift(pipe, shift) -> None:
+    """--shift: override the checkpoint's sampler.shift, the time-shift of the flow schedule
+    (`sampling.sampler.flow_schedule`: 1 = uniform steps, above 1 more of them at high noise)."""
+    if shift is not None:
+        pipe.config.sampler.shift = float(shift)
+
+
+def _add_shift(p, prefix: str = "") -> None:
+    p.add_argument("--shift", type=_positive_float, default=None,
+                   help=prefix + "time-shift of the flow schedule (default: the checkpoint's; 1 = uniform steps, "
+                   "above 1 more steps at high noise)")
+
+
 def _set_start_candidates(pipe, n) -> None:
     """--start-candidates: override the checkpoint's sampler.start_candidates (1 = no draw selection)."""
     if n is not None:
@@ -676,6 +696,7 @@ def cmd_long_horizon(argv):
                    help=f"{' | '.join(STRATEGIES)}; repeat or comma-separate (default: all three)")
     p.add_argument("--steps", type=_positive_int, default=None, help="denoising steps per block")
     p.add_argument("--cfg", type=float, default=None, help="classifier-free guidance scale")
+    _add_shift(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mask", choices=MASK_KINDS, default=None, help="mask for segments that set none")
     p.add_argument("--prefix-blocks", type=_positive_int, default=DEFAULT_PREFIX_BLOCKS,
@@ -699,6 +720,7 @@ def cmd_long_horizon(argv):
     pipe.precision = a.precision
     _set_window_hop(pipe, a.window_hop)
     _set_start_candidates(pipe, a.start_candidates)
+    _set_shift(pipe, a.shift)
     out = long_horizon_report(pipe, timeline, strategies, seed=a.seed, steps=a.steps, cfg_scale=a.cfg,
                               mask=a.mask, prefix_blocks=a.prefix_blocks, save_dir=a.save_dir)
     out["timeline"] = str(a.timeline)
@@ -871,6 +893,7 @@ def cmd_physics(argv):
     p.add_argument("--seed", type=int, default=0, help="--generate: first seed")
     p.add_argument("--steps", type=_positive_int, default=None, help="--generate: denoising steps per block")
     p.add_argument("--cfg", type=float, default=None, help="--generate: classifier-free guidance scale")
+    _add_shift(p, "--generate: ")
     p.add_argument("--save-dir", default=None, help="--generate: also write every take's .npz here")
     p.add_argument("--no-cleanup", action="store_true", help="--generate: measure the raw model (no clean-up pass)")
     p.add_argument("--cleanup", action="store_true",
@@ -913,8 +936,9 @@ def cmd_physics(argv):
         pipe = _load_pipeline(a.checkpoint, a.device)
         _set_window_hop(pipe, a.window_hop)
         _set_start_candidates(pipe, a.start_candidates)
+        _set_shift(pipe, a.shift)
         info = {**_model_info(pipe), "timeline": str(a.timeline), "cleanup": not a.no_cleanup,
-                "window_hop": pipe.config.sampler.window_hop}
+                "window_hop": pipe.config.sampler.window_hop, "shift": pipe.config.sampler.shift}
         for seed in range(a.seed, a.seed + a.seeds):
             m = pipe.generate(timeline, seed=seed, steps=a.steps, cfg_scale=a.cfg, cleanup=not a.no_cleanup)
             name = f"{Path(a.timeline).stem}_s{seed}"
@@ -948,6 +972,7 @@ def cmd_captions(argv):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=_positive_int, default=None, help="denoising steps per block")
     p.add_argument("--cfg", type=float, default=None, help="classifier-free guidance scale")
+    _add_shift(p)
     p.add_argument("--no-cleanup", action="store_true", help="measure the raw model (no clean-up pass)")
     p.add_argument("--only", default=None, help="comma-separated suite names (default: all)")
     p.add_argument("--save-dir", default=None, help="also write every take's .npz here")
@@ -966,6 +991,7 @@ def cmd_captions(argv):
     _save_dir(a.save_dir)
     pipe = _load_pipeline(a.checkpoint, a.device)
     _set_start_candidates(pipe, a.start_candidates)
+    _set_shift(pipe, a.shift)
     takes = []
     for entry in CAPTION_SUITE:
         if entry["name"] not in only:
