@@ -112,7 +112,7 @@ class INTERCMDM_OT_check_python(Operator):
         if not info.get("ok"):
             self.report({"ERROR"}, rt.python_status + ". " + deps.HOW_TO_FIX)
             return {"CANCELLED"}
-        self.report({"INFO"}, rt.python_status)
+        self.report({"WARNING"} if deps.text_missing_note(info) else {"INFO"}, rt.python_status)
         return {"FINISHED"}
 
 
