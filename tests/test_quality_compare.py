@@ -42,6 +42,17 @@ def test_the_jobs_cover_every_evaluation(bench_script, tmp_path):
     sh = dict(m.jobs(ck, ["captions", "long"], tmp_path, sampler={"a": ["--shift", "2.0"]}))
     assert sh["a/caps_clean_0.json"][-2:] == ["--shift", "2.0"] and sh["a/long_0.json"][-2:] == ["--shift", "2.0"]
     assert "--shift" not in sh["b/long_0.json"]
+    # the flags reach the commands through main() (dry run): LABEL=VALUE per flag, for that label only
+    import contextlib
+    import io
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert m.main(["--checkpoint", f"a={tmp_path}", "--checkpoint", f"b={tmp_path}", "--only", "long",
+                       "--start-candidates", "b=16", "--shift", "b=2", "--dry-run"]) == 0
+    lines = dict(ln.split(": ", 1) for ln in buf.getvalue().splitlines())
+    assert lines["b/long_0.json"].endswith("--shift 2 --start-candidates 16") or \
+        lines["b/long_0.json"].endswith("--start-candidates 16 --shift 2")
+    assert "--start-candidates" not in lines["a/long_0.json"]
 
 
 def test_runs_through_the_cli_resumes_and_reports_failures(bench_script, tmp_path):

@@ -2,7 +2,8 @@
 
     python bench/quality/compare.py [--checkpoint [LABEL=]DIR ...] [--out out/quality] [--jobs 2]
                                     [--only physics,timelines,captions,recon,long,real] [--dry-run]
-                                    [--cfg LABEL=W] [--steps LABEL=N] [--shift LABEL=S] [--caption-seeds 12]
+                                    [--cfg LABEL=W] [--steps LABEL=N] [--shift LABEL=S]
+                                    [--start-candidates LABEL=K] [--caption-seeds 12]
 
 Every number comes from the `intercmdm eval` commands (the one implementation; this script only runs
 them and reads their JSON), one process per evaluation, `--jobs` at a time, each on one torch thread:
@@ -282,6 +283,8 @@ def main(argv=None) -> int:
     p.add_argument("--steps", action="append", default=[], metavar="LABEL=N", help="denoising steps, likewise")
     p.add_argument("--shift", action="append", default=[], metavar="LABEL=S",
                    help="time-shift of the flow schedule, likewise")
+    p.add_argument("--start-candidates", action="append", default=[], metavar="LABEL=K",
+                   help="draws per segment of the draw selection, likewise")
     p.add_argument("--jobs", type=int, default=2, help="evaluations at a time (one torch thread each)")
     p.add_argument("--caption-seeds", type=int, default=12, metavar="N",
                    help="eval captions on seeds 0..N-1, raw and cleaned (default 12: 4 seeds were too few "
@@ -299,7 +302,8 @@ def main(argv=None) -> int:
     if len({lb for lb, _ in cks}) != len(cks) or any(lb == "real" for lb, _ in cks):
         p.error("--checkpoint: every label must be distinct and not 'real' (give LABEL=DIR)")
     sampler = {}
-    for flag, items in (("--cfg", a.cfg), ("--steps", a.steps), ("--shift", a.shift)):
+    for flag, items in (("--cfg", a.cfg), ("--steps", a.steps), ("--shift", a.shift),
+                        ("--start-candidates", a.start_candidates)):
         for item in items:
             label, sep, value = item.partition("=")
             if not sep or label not in dict(cks):
