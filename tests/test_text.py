@@ -278,6 +278,8 @@ def test_encoder_folder_errors_name_the_problem(tmp_path):
         load_encoder(bad)
     with pytest.raises(FileNotFoundError, match="usable DistilBERT"):
         DistilBertEncoder(bad)
+    with pytest.raises(ValueError, match="512 positions"):
+        MiniLMEncoder(max_tokens=513)
 
 
 def test_distilbert_from_the_hub_cache_layout(tmp_path, monkeypatch):

@@ -195,6 +195,9 @@ class _WordPieceTextEncoder(TextEncoder):
     (`model/bert.py`, plain PyTorch: transformers is not imported)."""
 
     def __init__(self, model: WordPieceEncoder, tokenizer: WordPieceTokenizer, max_tokens: int, cache_size: int):
+        if max_tokens > model.config.max_positions:
+            raise ValueError(f"max_tokens (text.max_tokens) is {max_tokens}, but this encoder has "
+                             f"{model.config.max_positions} positions")
         super().__init__(model.config.dim, max_tokens, cache_size)
         self.model = model
         self.tokenizer = tokenizer
