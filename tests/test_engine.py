@@ -312,6 +312,11 @@ def test_bench_cli_smoke(capsys, tmp_path):
     # fp32: the better of the batched matmul and oneDNN's Linear (the engine's CPU path)
     assert run["roofline"]["fp32"]["peak_gflops"] == max(used["fp32_square_1024"], used.get("fp32_onednn_square_1024", 0))
     assert ("fp32_onednn_square_1024" in used) == _can_onednn_fp32()
+    from intercmdm_core.sampling.engine import PREPACK_DEFAULT, _can_prepack
+    if _can_onednn_fp32() and _can_prepack(torch.float32):     # the views-only engine measured beside it
+        pp = run["fp32_prepack"]
+        assert pp["prepacked"] == list(PREPACK_DEFAULT) and pp["max_joint_diff_m"] < 1e-4
+        assert set(pp["views_total_s"]) == set(pp["prepacked_total_s"])
     if _can_onednn_fp32():                              # the batched matmul measured beside it
         mm = run["fp32_matmul"]
         assert mm["max_joint_diff_m"] < 1e-4 and set(mm["batched_total_s"]) == set(mm["onednn_total_s"])
@@ -483,6 +488,35 @@ def test_fp32_through_onednn_and_the_batched_matmul(model, monkeypatch):
         StreamEngine(model, threads=1, precision="bf16", onednn=True)
 
 
+def test_fp32_prepacked_weights(model, monkeypatch):
+    """fp32 on oneDNN: the default prepacks every matmul weight but q|k|v (a copy of their own, in
+    oneDNN's layout); 'all' and () too; the latents equal the views' (the same kernel's math)."""
+    import intercmdm_core.sampling.engine as engine_mod
+    from intercmdm_core.sampling.engine import PREPACK_DEFAULT, _can_prepack
+    if not (_can_onednn_fp32() and _can_prepack(torch.float32)):
+        pytest.skip("this torch build has no oneDNN fp32 Linear")
+    segs = [{"text": "a", "seconds": 1.6, "mask": "leader_follower", "delta": 4}, {"text": "b", "seconds": 0.8}]
+    ref, views, eng0 = both(model, segs, engine_kw={"prepack": ()})
+    assert eng0.prepack_fp32 == () and isinstance(eng0.stack[0][(0, 1)]["wf2"][0], torch.Tensor)
+    for arg, names in ((None, PREPACK_DEFAULT), ("all", engine_mod._MATMULS)):
+        _, out, eng = both(model, segs, engine_kw={"prepack": arg})
+        assert eng.prepack_fp32 == tuple(names)
+        w = eng.stack[0][(0, 1)]
+        for name in engine_mod._MATMULS:            # a prepacked weight is oneDNN's copy; the rest are views
+            assert w[name][0].is_mkldnn == (name in names), name
+        assert rel(out, views) < 1e-6 and rel(out, ref) < TOL
+    assert "wqkv" not in PREPACK_DEFAULT
+    with pytest.raises(ValueError, match="unknown matmul"):
+        StreamEngine(model, threads=1, prepack=("wq",))
+    with pytest.raises(ValueError, match="'all' or None"):
+        StreamEngine(model, threads=1, prepack="some")
+    with pytest.raises(ValueError, match="oneDNN fp32 path"):
+        StreamEngine(model, threads=1, onednn=False, prepack=("wf2",))
+    assert StreamEngine(model, threads=1, onednn=False).prepack_fp32 == ()
+    monkeypatch.setattr(engine_mod, "_can_prepack", lambda *dtype: False)     # a build without it
+    assert StreamEngine(model, threads=1).prepack_fp32 == ()
+
+
 def test_int8_uses_torch_dynamic_quantization(model):
     eng = StreamEngine(model, threads=1, precision="int8")
     w = eng.stack[0][(0, 1)]["wqkv"]
@@ -494,7 +528,7 @@ def test_the_gpu_matmul_path_on_cpu(model, monkeypatch):
     """On a GPU, bf16 and fp16 run the plain batched matmul (no oneDNN prepacking): the same code runs
     here with prepacking switched off and must match fp32 to reduced-precision rounding."""
     import intercmdm_core.sampling.engine as engine_mod
-    monkeypatch.setattr(engine_mod, "_can_prepack", lambda: False)
+    monkeypatch.setattr(engine_mod, "_can_prepack", lambda *dtype: False)
     segs = [{"text": "a", "seconds": 1.6, "mask": "leader_follower", "delta": 4}, {"text": "b", "seconds": 0.8}]
     for precision, tol in (("bf16", 0.05), ("fp16", 0.02)):
         ref, out, eng = both(model, segs, engine_kw={"precision": precision})
@@ -561,12 +595,23 @@ def test_fp32_engine_shares_its_weights_with_the_model(tmp_path):
     assert all(torch.equal(v, state[k]) for k, v in m.state_dict().items())
     assert torch.equal(rollout(m, encode, tl, **KW).latents, before)
     assert rel(rollout(m, encode, tl, denoiser_factory=eng, **KW).latents, before) < TOL
-    # weights loaded into the model later are the engine's too
+    # weights loaded into the model later are the engine's too: the views at once, the prepacked
+    # copies (oneDNN's fp32 path) at the next segment
     other = {k: v + 0.01 for k, v in state.items()}
     m.load_state_dict(other)
-    wf2 = eng.stack[1][(0, 1)]["wf2"]
-    wf2 = wf2[0] if isinstance(wf2, tuple) else wf2[0].t()       # [dout, din] either way
-    assert torch.equal(wf2, other["layers.1.persons.0.ffn.2.weight"])
+    wqkv = eng.stack[1][(0, 1)]["wqkv"]
+    wqkv = wqkv[0] if isinstance(wqkv, tuple) else wqkv[0].t()       # [dout, din] either way
+    assert torch.equal(wqkv[:32], other["layers.1.persons.0.q.weight"])
+    after = rollout(m, encode, tl, **KW).latents
+    assert rel(after, before) > 1e-3
+    assert eng.rebuilds == 0
+    assert rel(rollout(m, encode, tl, denoiser_factory=eng, **KW).latents, after) < TOL
+    assert eng.rebuilds == 1                              # rebuilt once, at the first segment after the load
+    # a second engine over the same model re-points its weights; neither rebuilds the other
+    eng2 = StreamEngine(m, threads=1)
+    for e in (eng, eng2, eng, eng2):
+        assert rel(rollout(m, encode, tl, denoiser_factory=e, **KW).latents, after) < TOL
+    assert (eng.rebuilds, eng2.rebuilds) == (1, 0)
     # a pipeline that holds such a model still saves and reloads the same numbers
     pipe = InterCMDMPipeline.from_config(InterCMDMConfig.preset("tiny"), seed=0)
     ref = {k: v.clone() for k, v in pipe.dit.state_dict().items()}

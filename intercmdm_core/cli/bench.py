@@ -697,6 +697,25 @@ def bench_preset(name: str, a) -> dict:
             "max_joint_diff_m": max(float(np.abs(runs[fr]["joints"] - joints["fp32", fr]).max())
                                     for fr in lat_frames)}
 
+    # -- fp32 on oneDNN: the default's prepacked weights against views of the stacks only --------------
+    if engines["fp32"].prepack_fp32:
+        _log(f"  {name}: {'/'.join(map(str, lat_frames))} frames, cached fp32, no prepacked weights")
+        views = StreamEngine(pipe.dit, precision="fp32", threads=threads, share_weights=False, prepack=())
+        pipe.generate(_timeline(24, None), steps=min(steps, 4), engine=views, start_candidates=1)
+        runs = {fr: timed_generate(pipe, _timeline(fr, None), steps=steps, engine=views, repeat=a.repeat)
+                for fr in lat_frames}
+        del views
+        res["fp32_prepack"] = {
+            "prepacked": list(engines["fp32"].prepack_fp32),
+            "prepacked_first_block_s": res["precisions"]["fp32"]["first_block_s"],
+            "views_first_block_s": min(r["first_block_s"] for r in runs.values()),
+            "prepacked_total_s": {str(fr): res["runs"][f"cached_fp32_{fr}"]["total_s"] for fr in lat_frames},
+            "views_total_s": {str(fr): r["total_s"] for fr, r in runs.items()},
+            "prepacked_steady_fps": res["precisions"]["fp32"]["steady_fps"],
+            "views_steady_fps": runs[lat_frames[-1]]["steady_fps"],
+            "max_joint_diff_m": max(float(np.abs(runs[fr]["joints"] - joints["fp32", fr]).max())
+                                    for fr in lat_frames)}
+
     # -- timeline length and caption density: in a fresh process that holds only the chosen engine,
     #    so that its peak RSS is what a user's process needs (text encoder included) ------------------
     res["engine_weight_mb"] = round(engines[best_label].weight_bytes() / 2 ** 20, 1)
@@ -876,6 +895,12 @@ def table(report: dict) -> str:
             lines.append(f"fp32 matmul: oneDNN's Linear totals {mm['onednn_total_s']}, steady {mm['onednn_steady_fps']} "
                          f"FPS against the batched matmul's {mm['batched_total_s']}, {mm['batched_steady_fps']} FPS; "
                          f"max joint difference {mm['max_joint_diff_m']:.1e} m")
+        if "fp32_prepack" in r:
+            pp = r["fp32_prepack"]
+            lines.append(f"fp32 prepacked ({', '.join(pp['prepacked'])}): first block {pp['prepacked_first_block_s']} s, "
+                         f"totals {pp['prepacked_total_s']}, steady {pp['prepacked_steady_fps']} FPS against views only: "
+                         f"{pp['views_first_block_s']} s, {pp['views_total_s']}, {pp['views_steady_fps']} FPS; "
+                         f"max joint difference {pp['max_joint_diff_m']:.1e} m")
         if "scaling" in r:
             for f, v in r["scaling"].items():
                 lines.append(f"  {f:>5s} frames, {v['captions']} captions: {v['ms_per_frame']:.2f} ms/frame "

@@ -116,7 +116,8 @@ class StreamEngine:
     """Cached denoisers for the pyramid sampler. Pass the engine itself as `denoiser_factory`."""
 
     def __init__(self, model, *, bf16: bool = False, precision: str | None = None, threads: int | None = None,
-                 finality: str = "exact", share_weights: bool = True, onednn: bool | None = None):
+                 finality: str = "exact", share_weights: bool = True, onednn: bool | None = None,
+                 prepack: tuple[str, ...] | str | None = None):
         if finality not in ("exact", "clean"):
             raise ValueError(f"finality: must be 'exact' or 'clean', got {finality!r}")
         precision = precision or ("bf16" if bf16 else "fp32")
@@ -157,11 +158,48 @@ class StreamEngine:
             raise ValueError("onednn: the oneDNN fp32 path is for precision 'fp32' on the CPU")
         self.onednn = bool(precision == "fp32" and self.device.type == "cpu"
                            and onednn is not False and _can_onednn_fp32())
+        # fp32 on oneDNN: these matmul weights ("wqkv", "wo", "wcq", "wco", "wf1", "wf2") also in oneDNN's
+        # prepacked layout, a copy of their own (the model keeps its weights; the same results to the
+        # bit). None: every one but q|k|v (PREPACK_DEFAULT), "all": all six, (): none
+        if prepack is None:
+            prepack = PREPACK_DEFAULT if self.onednn and _can_prepack(torch.float32) else ()
+        elif prepack == "all":
+            prepack = _MATMULS
+        elif isinstance(prepack, str):
+            raise ValueError(f"prepack: a tuple of matmul weight names, 'all' or None, got {prepack!r}")
+        prepack = tuple(prepack)
+        unknown = sorted(set(prepack) - set(_MATMULS))
+        if unknown:
+            raise ValueError(f"prepack: unknown matmul weight(s) {', '.join(unknown)}; choose from {', '.join(_MATMULS)}")
+        if prepack and not (self.onednn and _can_prepack(torch.float32)):
+            raise ValueError("prepack: prepacked fp32 weights need the oneDNN fp32 path (precision 'fp32' on the CPU)")
+        self.prepack_fp32 = prepack
         # fp32 over an fp32 model: the model's matmul weights become views of the stacks (one copy)
-        share = precision == "fp32" and share_weights and model.layers[0].persons[0].q.weight.dtype == torch.float32
+        self.shares_weights = (precision == "fp32" and share_weights
+                               and model.layers[0].persons[0].q.weight.dtype == torch.float32)
+        self._graphs: dict = {}
+        self.rebuilds = -1                              # builds after the first
+        self._build()
+        self.reset_stats()
+
+    def _weights_changed(self) -> bool:
+        # the parameters the last build read (the model's own, and the views of this engine's stacks
+        # it shares), each against its in-place write count then; a later engine that re-points the
+        # model's weights to its own stacks leaves these as they were, so two engines do not rebuild
+        # each other
+        return any(t._version != v for t, v in self._seen)
+
+    def _build(self) -> None:
+        """The engine's copy of the model: stacked (and converted) weights, and empty tables of
+        modulations per noise level. Run again by a segment that finds the model's weights changed
+        (load_state_dict, an optimizer step), so the engine computes with the model's weights; with
+        several engines over one model, every engine follows writes into the weights it reads (the
+        last-made one's shared stacks, and the model's unshared parameters)."""
+        precision, share = self.precision, self.shares_weights
+        self.rebuilds += 1
+        self.stack = []
         with torch.no_grad():
-            stacks = []
-            for layer in model.layers:
+            for layer in self.model.layers:
                 # layer by layer, so that the model's old weights of a layer are freed before the next
                 # layer is stacked: the transient is one layer's weights (Base: 20 MiB), not all of
                 # them (160 MiB, which set the peak RSS of a generating process)
@@ -175,15 +213,14 @@ class StreamEngine:
                     return_freed_memory()
                 if self.onednn:
                     W = _onednn_views(W)
-                stacks.append(W)
-            self.stack = [_views(W) for W in stacks]
-        self.shares_weights = share
+                    for name in self.prepack_fp32:
+                        W[name] = _prepacked(W[name])
+                self.stack.append(_views(W))
         self._levels: dict[float, int] = {}
         self._mods: torch.Tensor | None = None          # [L, 6, 2, n_levels, d]
         self._temb: torch.Tensor | None = None          # [n_levels, d]
         self._rope = (None, None)
-        self._graphs: dict = {}
-        self.reset_stats()
+        self._seen = [(t, t._version) for t in self.model.parameters()]
 
     def weight_bytes(self) -> int:
         """Bytes of the engine's own (stacked) copy of the transformer weights."""
@@ -197,11 +234,13 @@ class StreamEngine:
             try:
                 return t.numel() * t.element_size()
             except RuntimeError:    # an opaque oneDNN tensor: count its logical size
-                return t.numel() * 2
+                return t.numel() * (torch.finfo(t.dtype).bits // 8)
         return sum(size(t) for W in self.stack for t in W[(0, 1)].values())
 
     def __call__(self, cond, uncond, cfg_scale) -> "CachedDenoiser":
         self.stats["segments"] += 1
+        if self._weights_changed():
+            self._build()
         return CachedDenoiser(self, cond, uncond, cfg_scale)
 
     def reset_stats(self) -> None:
@@ -373,16 +412,17 @@ def _quantize(W: dict) -> dict:
     return _per_person(W, lambda w, b: (_int8_linear(w, b), None))
 
 
-def _can_prepack() -> bool:
-    """Whether oneDNN's prepacked bf16 Linear (the one torch.compile's CPU backend uses) works here."""
+def _can_prepack(dtype=torch.bfloat16) -> bool:
+    """Whether oneDNN's prepacked Linear (the one torch.compile's CPU backend uses) works here in dtype."""
     try:
         mk = torch.ops.mkldnn
         g = torch.Generator().manual_seed(0)
-        w = torch.randn(24, 16, generator=g).to(torch.bfloat16)
-        b = torch.randn(24, generator=g).to(torch.bfloat16)
-        x = torch.randn(5, 16, generator=g).to(torch.bfloat16)
+        w = torch.randn(24, 16, generator=g).to(dtype)
+        b = torch.randn(24, generator=g).to(dtype)
+        x = torch.randn(5, 16, generator=g).to(dtype)
         y = mk._linear_pointwise(x, mk._reorder_linear_weight(w, 5), b, "none", [], "")
-        return bool(torch.allclose(y.float(), F.linear(x, w, b).float(), atol=0.05, rtol=0.02))
+        tol = (1e-5, 1e-5) if dtype == torch.float32 else (0.05, 0.02)
+        return bool(y.dtype == dtype and torch.allclose(y.float(), F.linear(x, w, b).float(), atol=tol[0], rtol=tol[1]))
     except Exception:  # op missing in this build, or oneDNN refuses the CPU
         return False
 
@@ -404,10 +444,23 @@ def _onednn_views(W: dict) -> dict:
     return _per_person(W, lambda w, b: (w.t(), b[0]))
 
 
+_MATMULS = ("wqkv", "wo", "wcq", "wco", "wf1", "wf2")
+# the fp32 weights prepacked by default: all but q|k|v, 70 % of the matmul bytes (Base: +112 MiB, which
+# keeps a generating process under 1.2 GB; all six: +160 MiB, at the line). Zen 5 EPYC, Base, joints
+# equal to the bit: first block -25 %, 300 frames -8 % (all six: -28 %, -10 %); docs/ENGINE.md
+PREPACK_DEFAULT = ("wo", "wcq", "wco", "wf1", "wf2")
+
+
 def _prepack(W: dict, rows_hint: int = 64) -> dict:
     """Stacked bf16 matmul weights -> per-person prepacked oneDNN weights (tuples), in place."""
     reorder = torch.ops.mkldnn._reorder_linear_weight
     return _per_person(W, lambda w, b: (reorder(w.t().contiguous(), rows_hint), b[0].contiguous()))
+
+
+def _prepacked(ws: tuple, rows_hint: int = 64) -> tuple:
+    """Per-person [dout, din] weights (views) -> oneDNN's prepacked layout, each a copy of its own."""
+    reorder = torch.ops.mkldnn._reorder_linear_weight
+    return tuple(reorder(w.contiguous(), rows_hint) for w in ws)
 
 
 def _rms(x, w, eps: float):
