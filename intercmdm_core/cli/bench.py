@@ -679,42 +679,30 @@ def bench_preset(name: str, a) -> dict:
             "max_joint_diff_m": max(float(np.abs(pyr[fr]["joints"] - joints[best_label, fr]).max())
                                     for fr in lat_frames)}
 
-    # -- fp32's matmul: oneDNN's Linear on views (the engine's CPU default) against the batched one --
-    if engines["fp32"].onednn:
-        _log(f"  {name}: {'/'.join(map(str, lat_frames))} frames, cached fp32, the batched matmul")
-        bat = StreamEngine(pipe.dit, precision="fp32", threads=threads, share_weights=False, onednn=False)
-        pipe.generate(_timeline(24, None), steps=min(steps, 4), engine=bat, start_candidates=1)
-        runs = {fr: timed_generate(pipe, _timeline(fr, None), steps=steps, engine=bat, repeat=a.repeat)
+    def fp32_beside(what: str, ours: str, theirs: str, **engine_kw) -> dict:
+        """The default fp32 engine's runs beside another fp32 engine's (`engine_kw`), same timelines."""
+        _log(f"  {name}: {'/'.join(map(str, lat_frames))} frames, cached fp32, {what}")
+        other = StreamEngine(pipe.dit, precision="fp32", threads=threads, share_weights=False, **engine_kw)
+        pipe.generate(_timeline(24, None), steps=min(steps, 4), engine=other, start_candidates=1)
+        runs = {fr: timed_generate(pipe, _timeline(fr, None), steps=steps, engine=other, repeat=a.repeat)
                 for fr in lat_frames}
-        del bat
-        res["fp32_matmul"] = {
-            "onednn_first_block_s": res["precisions"]["fp32"]["first_block_s"],
-            "batched_first_block_s": min(r["first_block_s"] for r in runs.values()),
-            "onednn_total_s": {str(fr): res["runs"][f"cached_fp32_{fr}"]["total_s"] for fr in lat_frames},
-            "batched_total_s": {str(fr): r["total_s"] for fr, r in runs.items()},
-            "onednn_steady_fps": res["precisions"]["fp32"]["steady_fps"],
-            "batched_steady_fps": runs[lat_frames[-1]]["steady_fps"],
+        return {
+            f"{ours}_first_block_s": res["precisions"]["fp32"]["first_block_s"],
+            f"{theirs}_first_block_s": min(r["first_block_s"] for r in runs.values()),
+            f"{ours}_total_s": {str(fr): res["runs"][f"cached_fp32_{fr}"]["total_s"] for fr in lat_frames},
+            f"{theirs}_total_s": {str(fr): r["total_s"] for fr, r in runs.items()},
+            f"{ours}_steady_fps": res["precisions"]["fp32"]["steady_fps"],
+            f"{theirs}_steady_fps": runs[lat_frames[-1]]["steady_fps"],
             "max_joint_diff_m": max(float(np.abs(runs[fr]["joints"] - joints["fp32", fr]).max())
                                     for fr in lat_frames)}
 
+    # -- fp32's matmul: oneDNN's Linear (the engine's CPU default) against the batched one ------------
+    if engines["fp32"].onednn:
+        res["fp32_matmul"] = fp32_beside("the batched matmul", "onednn", "batched", onednn=False)
     # -- fp32 on oneDNN: the default's prepacked weights against views of the stacks only --------------
     if engines["fp32"].prepack_fp32:
-        _log(f"  {name}: {'/'.join(map(str, lat_frames))} frames, cached fp32, no prepacked weights")
-        views = StreamEngine(pipe.dit, precision="fp32", threads=threads, share_weights=False, prepack=())
-        pipe.generate(_timeline(24, None), steps=min(steps, 4), engine=views, start_candidates=1)
-        runs = {fr: timed_generate(pipe, _timeline(fr, None), steps=steps, engine=views, repeat=a.repeat)
-                for fr in lat_frames}
-        del views
-        res["fp32_prepack"] = {
-            "prepacked": list(engines["fp32"].prepack_fp32),
-            "prepacked_first_block_s": res["precisions"]["fp32"]["first_block_s"],
-            "views_first_block_s": min(r["first_block_s"] for r in runs.values()),
-            "prepacked_total_s": {str(fr): res["runs"][f"cached_fp32_{fr}"]["total_s"] for fr in lat_frames},
-            "views_total_s": {str(fr): r["total_s"] for fr, r in runs.items()},
-            "prepacked_steady_fps": res["precisions"]["fp32"]["steady_fps"],
-            "views_steady_fps": runs[lat_frames[-1]]["steady_fps"],
-            "max_joint_diff_m": max(float(np.abs(runs[fr]["joints"] - joints["fp32", fr]).max())
-                                    for fr in lat_frames)}
+        res["fp32_prepack"] = {"prepacked": list(engines["fp32"].prepack_fp32),
+                               **fp32_beside("no prepacked weights", "prepacked", "views", prepack=())}
 
     # -- timeline length and caption density: in a fresh process that holds only the chosen engine,
     #    so that its peak RSS is what a user's process needs (text encoder included) ------------------
