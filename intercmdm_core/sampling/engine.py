@@ -161,8 +161,9 @@ class StreamEngine:
         # fp32 on oneDNN: these matmul weights ("wqkv", "wo", "wcq", "wco", "wf1", "wf2") also in oneDNN's
         # prepacked layout, a copy of their own (the model keeps its weights; the same results to the
         # bit). None: every one but q|k|v (PREPACK_DEFAULT), "all": all six, (): none
+        can_prepack = self.onednn and _can_prepack(torch.float32)
         if prepack is None:
-            prepack = PREPACK_DEFAULT if self.onednn and _can_prepack(torch.float32) else ()
+            prepack = PREPACK_DEFAULT if can_prepack else ()
         elif prepack == "all":
             prepack = _MATMULS
         elif isinstance(prepack, str):
@@ -171,7 +172,7 @@ class StreamEngine:
         unknown = sorted(set(prepack) - set(_MATMULS))
         if unknown:
             raise ValueError(f"prepack: unknown matmul weight(s) {', '.join(unknown)}; choose from {', '.join(_MATMULS)}")
-        if prepack and not (self.onednn and _can_prepack(torch.float32)):
+        if prepack and not can_prepack:
             raise ValueError("prepack: prepacked fp32 weights need the oneDNN fp32 path (precision 'fp32' on the CPU)")
         self.prepack_fp32 = prepack
         # fp32 over an fp32 model: the model's matmul weights become views of the stacks (one copy)
