@@ -311,7 +311,11 @@ class MiniLMEncoder(_WordPieceTextEncoder):
     the tokenizers package; bit-identical to transformers' BertModel there, tests/test_text.py). The
     mask comes from the tokenizer's attention mask ([CLS] and [SEP] are real tokens).
 
-    Timing (TIMING_PLACEHOLDER)
+    Timing (Zen 5 EPYC, flags avx512f / avx512_bf16 / avx512_vnni, no AMX; 1 torch thread, torch 2.13,
+    captions of 7 words, after a warm-up call; three runs): about 8 ms per sentence encoded one at a
+    time (`encode([caption])`), about 3 ms per sentence in one batch of 32 distinct captions, about
+    0.01 ms for a cached caption. Loading: 0.05-0.09 s after `import torch` (the weights are mapped
+    from the package's safetensors file; 2.9 s through transformers before).
 
     Args:
         max_tokens: padded token count L, [CLS] and [SEP] included.
