@@ -111,9 +111,9 @@ def load_checkpoint(path: str | Path | None) -> tuple[InterCMDMConfig, dict[str,
         # the weights' own config guards against a config.json of another model; the sampler's
         # settings (steps, CFG scale, window, draws) are defaults of inference, not of the weights,
         # and config.json may retune them without rewriting the weights file
-        stored = InterCMDMConfig.from_json(meta["intercmdm_config"]).to_dict()
-        if {k: v for k, v in stored.items() if k not in TUNABLE} != \
-                {k: v for k, v in config.to_dict().items() if k not in TUNABLE}:
+        def fixed(c: InterCMDMConfig) -> dict:
+            return {k: v for k, v in c.to_dict().items() if k not in TUNABLE}
+        if fixed(InterCMDMConfig.from_json(meta["intercmdm_config"])) != fixed(config):
             raise CheckpointError(f"{folder}: {CONFIG} does not match the config stored in {WEIGHTS} "
                                   f"(outside its {', '.join(TUNABLE)} section)")
     try:

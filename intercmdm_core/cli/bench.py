@@ -878,17 +878,16 @@ def table(report: dict) -> str:
                          f"against {fa['pyramid_steady_fps_after_first_block']}); playback start "
                          f"{fa['playback_start_s']} against {fa['pyramid_playback_start_s']} s; "
                          f"max joint difference {fa['max_joint_diff_m']} m")
-        if "fp32_matmul" in r:
-            mm = r["fp32_matmul"]
-            lines.append(f"fp32 matmul: oneDNN's Linear totals {mm['onednn_total_s']}, steady {mm['onednn_steady_fps']} "
-                         f"FPS against the batched matmul's {mm['batched_total_s']}, {mm['batched_steady_fps']} FPS; "
-                         f"max joint difference {mm['max_joint_diff_m']:.1e} m")
-        if "fp32_prepack" in r:
-            pp = r["fp32_prepack"]
-            lines.append(f"fp32 prepacked ({', '.join(pp['prepacked'])}): first block {pp['prepacked_first_block_s']} s, "
-                         f"totals {pp['prepacked_total_s']}, steady {pp['prepacked_steady_fps']} FPS against views only: "
-                         f"{pp['views_first_block_s']} s, {pp['views_total_s']}, {pp['views_steady_fps']} FPS; "
-                         f"max joint difference {pp['max_joint_diff_m']:.1e} m")
+        for key, title, ours, theirs, other in (
+                ("fp32_matmul", "fp32 matmul: oneDNN's Linear", "onednn", "batched", "the batched matmul"),
+                ("fp32_prepack", "fp32 prepacked ({})", "prepacked", "views", "views only")):
+            if key in r:            # `fp32_beside`'s figures: the default engine, then the other
+                b = r[key]
+                lines.append(f"{title.format(', '.join(b.get('prepacked', [])))}: first block "
+                             f"{b[ours + '_first_block_s']} s, totals {b[ours + '_total_s']}, steady "
+                             f"{b[ours + '_steady_fps']} FPS against {other}: {b[theirs + '_first_block_s']} s, "
+                             f"{b[theirs + '_total_s']}, {b[theirs + '_steady_fps']} FPS; "
+                             f"max joint difference {b['max_joint_diff_m']:.1e} m")
         if "scaling" in r:
             for f, v in r["scaling"].items():
                 lines.append(f"  {f:>5s} frames, {v['captions']} captions: {v['ms_per_frame']:.2f} ms/frame "
