@@ -203,6 +203,7 @@ class TrainConfig:
     vae_travel_weight: float = 0.0 # weight of the pelvis's squared ground-travel error over 8 frames (cm^2)
     vae_sway_weight: float = 0.0   # weight of the squared error of the pelvis's slow ground acceleration (cm^2)
     vae_latent_noise: float = 0.0  # train the decoder on mu + this x latent std x N(0, 1) (robust decoding)
+    vae_warmup_steps: int = 0      # linear lr warm-up over this many VAE steps (0: none, as before)
     grad_clip: float = 1.0
     lr_milestones: tuple = (0.5, 0.75)   # lr x0.1 at these fractions of the run ("twice", the paper)
 

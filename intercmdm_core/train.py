@@ -365,7 +365,7 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
     # the weights of `TemporalVAE.body_terms`, by the name of the term
     body_weights = {k: getattr(tc, f"vae_{k}_weight") for k in ("bone", "acc", "joint", "floor", "foot", "travel", "sway")}
     for name, value in [*((f"vae_{k}_weight", w) for k, w in body_weights.items()),
-                        ("vae_latent_noise", tc.vae_latent_noise)]:
+                        ("vae_latent_noise", tc.vae_latent_noise), ("vae_warmup_steps", tc.vae_warmup_steps)]:
         if value < 0:
             raise ValueError(f"train.{name} must not be negative")
     vae = vae.to(device)
@@ -396,7 +396,7 @@ def train_vae(cfg: InterCMDMConfig, seqs: list[np.ndarray], out: Path, *, steps:
         x = vae.normalizer.normalize(xb[sl].to(device))
         mask = m_all[idx[sl]].to(device)
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, steps, tc.vae_lr, tc.lr_milestones)
+            g["lr"] = lr_at(step, steps, tc.vae_lr, tc.lr_milestones, warmup=tc.vae_warmup_steps)
         recon, mu, logvar = model(x, noise) if tc.vae_decoder_only else model(x)
         terms = vae.loss_terms(x, recon, mu, logvar, mask=mask, feature_weights=weights,
                                vel_weight=tc.vae_vel_weight)

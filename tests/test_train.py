@@ -51,6 +51,20 @@ def test_overrides_and_lr_schedule():
     assert lr_at(80, 100, 1.0) == pytest.approx(0.01)
 
 
+def test_vae_warmup_ramps_the_lr(tmp_path):
+    """train.vae_warmup_steps: the VAE's lr rises linearly over the first steps, then follows the
+    step decay; 0 (the default) starts at the full lr, as before."""
+    seqs = [p for f in synthetic_features(2) for p in f]
+    train_vae(tiny_cfg(vae_warmup_steps=4), seqs, tmp_path / "w", steps=8, log_every=1, progress=False,
+              mirror=False)
+    lrs = [r["lr"] for r in read_log(tmp_path / "w")]
+    assert lrs[:5] == pytest.approx([2.5e-3, 5e-3, 7.5e-3, 1e-2, 1e-3])    # x0.1 at half of the 8 steps
+    train_vae(tiny_cfg(), seqs, tmp_path / "n", steps=2, log_every=1, progress=False, mirror=False)
+    assert read_log(tmp_path / "n")[0]["lr"] == pytest.approx(1e-2)
+    with pytest.raises(ValueError, match="vae_warmup_steps"):
+        train_vae(tiny_cfg(vae_warmup_steps=-1), seqs, tmp_path / "neg", steps=1, progress=False, mirror=False)
+
+
 def test_turn_features_keeps_heights_and_turns_positions():
     f = synthetic_features(1)[0]
     r = turn_features(f, np.pi / 2)
