@@ -156,11 +156,62 @@ replace_weights(sys.argv[1], sys.argv[2], "dit", sys.argv[3], blend=float(sys.ar
 PYEOF
     FINAL=$RUNS/v8
 fi
+# 7. the v9 candidate (off: V9=1 makes it; not shipped, model card "v9 candidate"): (a) the whole VAE
+#    from v8's, V9_VAE_STEPS steps with stage 4's terms at lr V9_VAE_LR after a V9_VAE_WARMUP-step
+#    warm-up (x0.1 at 80 % and 95 %); (b) v8's DiT on (a)'s latents with stage 6's flags, one run of
+#    V9_DIT_STEPS steps per entry of V9_DIT_PAIRS (train.pairs_weight of that run), each from the last;
+#    (c) (a)'s decoder alone with stage 4's decoder flags (latent noise V6_DEC_NOISE, acceleration
+#    V6_DEC_ACC); (b) and (c) are independent
+V9=${V9:-0}
+V9_VAE_STEPS=${V9_VAE_STEPS:-6000}
+V9_VAE_LR=${V9_VAE_LR:-0.001}
+V9_VAE_WARMUP=${V9_VAE_WARMUP:-300}
+V9_DIT_STEPS=${V9_DIT_STEPS:-1200}
+V9_DIT_PAIRS=${V9_DIT_PAIRS:-"6 2"}
+if [ "$V9" -gt 0 ]; then
+    if [ ! -f "$RUNS/v9_vae/final/model.safetensors" ]; then
+    $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v9_vae --init $FINAL --preset demo \
+        --steps $V9_VAE_STEPS --ckpt-every 1000 --log-every 20 --device auto --holdout "$HOLDOUT" \
+        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=0.01 "${V6_TERMS[@]}" \
+        --set train.vae_lr=$V9_VAE_LR --set train.vae_warmup_steps=$V9_VAE_WARMUP
+    fi
+    INIT=$FINAL
+    k=0
+    for pw in $V9_DIT_PAIRS; do
+        k=$((k + 1))
+        if [ ! -f "$RUNS/v9_dit$k/final/model.safetensors" ]; then
+        $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $RUNS/v9_vae/final --init $INIT --out $RUNS/v9_dit$k \
+            --steps $V9_DIT_STEPS "${DIT_FLAGS[@]}" --holdout "$DIT_HOLDOUT" --set train.symmetric_own_captions=true \
+            --set train.pairs_weight=$pw
+        fi
+        INIT=$RUNS/v9_dit$k/final
+    done
+    if [ ! -f "$RUNS/v9_dec/final/model.safetensors" ]; then
+    $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v9_dec --init $RUNS/v9_vae/final --preset demo \
+        --steps $VAE_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
+        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=$V6_DEC_ACC "${V6_TERMS[@]}" \
+        --set train.vae_decoder_only=true --set train.vae_latent_noise=$V6_DEC_NOISE
+    fi
+    $PY - "$INIT" "$RUNS/v9_dec/final" "$RUNS/v9" <<'PYEOF'
+import sys
+from intercmdm_core.checkpoint import replace_weights
+replace_weights(sys.argv[1], sys.argv[2], "vae", sys.argv[3])
+PYEOF
+    FINAL=$RUNS/v9
+fi
 rm -rf intercmdm_core/checkpoints/demo.new
 mkdir -p intercmdm_core/checkpoints/demo.new
 # $FINAL already carries the clean-up pass's settings of today's code (v4_base was written with them
 # above, and train-dit saves the config it ran with)
 cp "$FINAL/config.json" "$FINAL/model.safetensors" intercmdm_core/checkpoints/demo.new/
+# the sampler defaults chosen in the twenty-first session (model card, "Sampler settings"): config.json's
+# sampler section may differ from the config stored with the weights (checkpoint.TUNABLE)
+$PY - intercmdm_core/checkpoints/demo.new/config.json <<'PYEOF'
+import json, sys
+d = json.load(open(sys.argv[1]))
+d["config"]["sampler"].update(steps=10, cfg_scale=2.5)
+json.dump(d, open(sys.argv[1], "w"), indent=2, sort_keys=True)
+PYEOF
 [ -f intercmdm_core/checkpoints/demo/MODEL_CARD.md ] && cp intercmdm_core/checkpoints/demo/MODEL_CARD.md intercmdm_core/checkpoints/demo.new/
 rm -rf intercmdm_core/checkpoints/demo && mv intercmdm_core/checkpoints/demo.new intercmdm_core/checkpoints/demo
 echo "demo checkpoint written to intercmdm_core/checkpoints/demo"
