@@ -99,6 +99,21 @@ V6_DEC_NOISE=${V6_DEC_NOISE:-0.6}
 V6_DEC_ACC=${V6_DEC_ACC:-0.3}
 V6_VAE_STEPS=${V6_VAE_STEPS:-1200}
 V6_TERMS=(--set train.vae_joint_weight=0.006 --set train.vae_foot_weight=0.03 --set train.vae_travel_weight=0.005)
+# a checkpoint with the DiT of the first and the VAE of the second: with_vae DIT_CKPT VAE_CKPT OUT
+with_vae() {
+    $PY - "$1" "$2" "$3" <<'PYEOF'
+import sys
+from intercmdm_core.checkpoint import replace_weights
+replace_weights(sys.argv[1], sys.argv[2], "vae", sys.argv[3])
+PYEOF
+}
+# stage 4's decoder stage (the decoder alone, for the DiT's samples): decoder_stage OUT INIT
+decoder_stage() {
+    $PY -m intercmdm_core train-vae --data cmu:$CMU --out "$1" --init "$2" --preset demo \
+        --steps $VAE_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
+        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=$V6_DEC_ACC "${V6_TERMS[@]}" \
+        --set train.vae_decoder_only=true --set train.vae_latent_noise=$V6_DEC_NOISE
+}
 if [ "$V6" -gt 0 ]; then
     if [ ! -f "$RUNS/v6_vae/final/model.safetensors" ]; then
     $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v6_vae --init $FINAL --preset demo \
@@ -110,16 +125,9 @@ if [ "$V6" -gt 0 ]; then
         --steps $V5_STEPS "${DIT_FLAGS[@]}" --set train.symmetric_own_captions=true
     fi
     if [ ! -f "$RUNS/v6_dec/final/model.safetensors" ]; then
-    $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v6_dec --init $RUNS/v6_vae/final --preset demo \
-        --steps $VAE_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
-        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=$V6_DEC_ACC "${V6_TERMS[@]}" \
-        --set train.vae_decoder_only=true --set train.vae_latent_noise=$V6_DEC_NOISE
+    decoder_stage $RUNS/v6_dec $RUNS/v6_vae/final
     fi
-    $PY - "$RUNS/v6_dit/final" "$RUNS/v6_dec/final" "$RUNS/v6" <<'PYEOF'
-import sys
-from intercmdm_core.checkpoint import replace_weights
-replace_weights(sys.argv[1], sys.argv[2], "vae", sys.argv[3])
-PYEOF
+    with_vae "$RUNS/v6_dit/final" "$RUNS/v6_dec/final" "$RUNS/v6"
     FINAL=$RUNS/v6
 fi
 # 5. v7 (V7=0 ships v6): v6's DiT continued V7_STEPS steps on v6's latents with stage 3's flags and the
@@ -187,16 +195,9 @@ if [ "$V9" -gt 0 ]; then
         INIT=$RUNS/v9_dit$k/final
     done
     if [ ! -f "$RUNS/v9_dec/final/model.safetensors" ]; then
-    $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v9_dec --init $RUNS/v9_vae/final --preset demo \
-        --steps $VAE_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
-        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=$V6_DEC_ACC "${V6_TERMS[@]}" \
-        --set train.vae_decoder_only=true --set train.vae_latent_noise=$V6_DEC_NOISE
+    decoder_stage $RUNS/v9_dec $RUNS/v9_vae/final
     fi
-    $PY - "$INIT" "$RUNS/v9_dec/final" "$RUNS/v9" <<'PYEOF'
-import sys
-from intercmdm_core.checkpoint import replace_weights
-replace_weights(sys.argv[1], sys.argv[2], "vae", sys.argv[3])
-PYEOF
+    with_vae "$INIT" "$RUNS/v9_dec/final" "$RUNS/v9"
     FINAL=$RUNS/v9
 fi
 rm -rf intercmdm_core/checkpoints/demo.new
