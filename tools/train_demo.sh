@@ -205,12 +205,15 @@ mkdir -p intercmdm_core/checkpoints/demo.new
 # $FINAL already carries the clean-up pass's settings of today's code (v4_base was written with them
 # above, and train-dit saves the config it ran with)
 cp "$FINAL/config.json" "$FINAL/model.safetensors" intercmdm_core/checkpoints/demo.new/
-# the sampler defaults chosen in the twenty-first session (model card, "Sampler settings"): config.json's
-# sampler section may differ from the config stored with the weights (checkpoint.TUNABLE)
+# the bundled model's sampler settings (SamplerConfig.demo(), chosen in the twenty-first session: model
+# card, "Sampler settings"); config.json's sampler section may differ from the config stored with the
+# weights (checkpoint.TUNABLE)
 $PY - intercmdm_core/checkpoints/demo.new/config.json <<'PYEOF'
 import json, sys
+from intercmdm_core.config import SamplerConfig
 d = json.load(open(sys.argv[1]))
-d["config"]["sampler"].update(steps=10, cfg_scale=2.5)
+s = SamplerConfig.demo()
+d["config"]["sampler"].update(steps=s.steps, cfg_scale=s.cfg_scale)
 json.dump(d, open(sys.argv[1], "w"), indent=2, sort_keys=True)
 PYEOF
 [ -f intercmdm_core/checkpoints/demo/MODEL_CARD.md ] && cp intercmdm_core/checkpoints/demo/MODEL_CARD.md intercmdm_core/checkpoints/demo.new/
