@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Reproduces the bundled demo checkpoint v8 (intercmdm_core/checkpoints/demo) from the CMU data in
+# Reproduces the bundled demo checkpoint v9 (intercmdm_core/checkpoints/demo) from the CMU data in
 # ../shared/data/cmu (pairs, salsa, single, single_more, single_mp). See the model card.
 #
+# v9 is v8 with its VAE's decoder trained alone 6000 steps more at lr 1e-3 (stage 8; V9D=0 ships v8).
 # v8 is v7 with its DiT weights the mean of v7's and of a run 1800 steps on from them with the CMU pairs
 # weighted 6 and the synchronized walk 20_05+21_05 in the DiT's data (stage 6; V8=0 ships v7).
 # v7 is v6 with its DiT trained 3600 steps more with the CMU pairs weighted 3 (stage 5; V7=0 ships v6).
@@ -107,12 +108,14 @@ from intercmdm_core.checkpoint import replace_weights
 replace_weights(sys.argv[1], sys.argv[2], "vae", sys.argv[3])
 PYEOF
 }
-# stage 4's decoder stage (the decoder alone, for the DiT's samples): decoder_stage OUT INIT
+# stage 4's decoder stage (the decoder alone, for the DiT's samples): decoder_stage OUT INIT, by default
+# VAE_STEPS steps at the VAE flags' lr without a warm-up; decoder_stage OUT INIT STEPS LR WARMUP otherwise
 decoder_stage() {
     $PY -m intercmdm_core train-vae --data cmu:$CMU --out "$1" --init "$2" --preset demo \
-        --steps $VAE_STEPS --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
+        --steps ${3:-$VAE_STEPS} --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
         "${VAE_FLAGS[@]}" --set train.vae_acc_weight=$V6_DEC_ACC "${V6_TERMS[@]}" \
-        --set train.vae_decoder_only=true --set train.vae_latent_noise=$V6_DEC_NOISE
+        --set train.vae_decoder_only=true --set train.vae_latent_noise=$V6_DEC_NOISE \
+        --set train.vae_lr=${4:-0.0001} --set train.vae_warmup_steps=${5:-0}
 }
 if [ "$V6" -gt 0 ]; then
     if [ ! -f "$RUNS/v6_vae/final/model.safetensors" ]; then
@@ -164,7 +167,8 @@ replace_weights(sys.argv[1], sys.argv[2], "dit", sys.argv[3], blend=float(sys.ar
 PYEOF
     FINAL=$RUNS/v8
 fi
-# 7. the v9 candidate (off: V9=1 makes it; not shipped, model card "v9 candidate"): (a) the whole VAE
+# 7. the new-latents candidate (off: V9=1 makes it; not shipped, model card "A new-latents
+#    candidate"; stage 8 then trains its decoder, not v8's): (a) the whole VAE
 #    from v8's, V9_VAE_STEPS steps with stage 4's terms at lr V9_VAE_LR after a V9_VAE_WARMUP-step
 #    warm-up (x0.1 at 80 % and 95 %); (b) v8's DiT on (a)'s latents with stage 6's flags, one run of
 #    V9_DIT_STEPS steps per entry of V9_DIT_PAIRS (train.pairs_weight of that run), each from the last;
@@ -199,6 +203,20 @@ if [ "$V9" -gt 0 ]; then
     fi
     with_vae "$INIT" "$RUNS/v9_dec/final" "$RUNS/v9"
     FINAL=$RUNS/v9
+fi
+# 8. v9 (V9D=0 ships v8): the decoder of stage 6's (or 7's) checkpoint alone, with stage 4's decoder flags
+#    but V9D_STEPS steps at lr V9D_LR after a V9D_WARMUP-step warm-up (x0.1 at 80 % and 95 %); the
+#    encoder, and so every latent the DiT was trained on, stays as it was (model card, "v9")
+V9D=${V9D:-1}
+V9D_STEPS=${V9D_STEPS:-6000}
+V9D_LR=${V9D_LR:-0.001}
+V9D_WARMUP=${V9D_WARMUP:-300}
+if [ "$V9D" -gt 0 ]; then
+    if [ ! -f "$RUNS/v9d_dec/final/model.safetensors" ]; then
+    decoder_stage $RUNS/v9d_dec "$FINAL" $V9D_STEPS $V9D_LR $V9D_WARMUP
+    fi
+    with_vae "$FINAL" "$RUNS/v9d_dec/final" "$RUNS/v9d"
+    FINAL=$RUNS/v9d
 fi
 rm -rf intercmdm_core/checkpoints/demo.new
 mkdir -p intercmdm_core/checkpoints/demo.new
