@@ -44,6 +44,40 @@ DIT_FLAGS=(--preset demo --ckpt-every 100 --log-every 10 --device auto --holdout
     --set train.intrusion_max_level=$INTRUSION_MAX_LEVEL --set train.distance_weight=$DISTANCE
     --set train.batch_size=16 --set train.seq_frames=144 --set train.lr=$DIT_LR
     --set "train.lr_milestones=[0.5,0.8]")
+# the helpers every stage below shares (the arrays and variables they read are set before their first call)
+# a checkpoint with the DiT of the first and the VAE of the second: with_vae DIT_CKPT VAE_CKPT OUT
+with_vae() {
+    $PY - "$1" "$2" "$3" <<'PYEOF'
+import sys
+from intercmdm_core.checkpoint import replace_weights
+replace_weights(sys.argv[1], sys.argv[2], "vae", sys.argv[3])
+PYEOF
+}
+# a VAE run with the VAE flags and stage 4's terms (the whole VAE unless FLAG says otherwise; later
+# flags, --ckpt-every and --log-every too, win): vae_stage OUT INIT STEPS [FLAG ...]
+vae_stage() {
+    local out=$1 init=$2 steps=$3
+    shift 3
+    $PY -m intercmdm_core train-vae --data cmu:$CMU --out "$out" --init "$init" --preset demo \
+        --steps $steps --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
+        "${VAE_FLAGS[@]}" "${V6_TERMS[@]}" "$@"
+}
+# stage 4's decoder stage (the decoder alone, for the DiT's samples): decoder_stage OUT INIT [STEPS
+# [FLAG ...]], by default VAE_STEPS steps at the VAE flags' lr without a warm-up
+decoder_stage() {
+    local out=$1 init=$2 steps=${3:-$VAE_STEPS}
+    shift $(($# < 3 ? $# : 3))
+    vae_stage "$out" "$init" $steps --set train.vae_acc_weight=$V6_DEC_ACC \
+        --set train.vae_decoder_only=true --set train.vae_latent_noise=$V6_DEC_NOISE "$@"
+}
+# a DiT run with the DiT flags and per-person captions for the symmetric pairs (stage 3 on; later flags
+# win): dit_stage OUT VAE INIT STEPS [FLAG ...]
+dit_stage() {
+    local out=$1 vae=$2 init=$3 steps=$4
+    shift 4
+    $PY -m intercmdm_core train-dit --data cmu:$CMU --vae "$vae" --init "$init" --out "$out" \
+        --steps $steps "${DIT_FLAGS[@]}" --set train.symmetric_own_captions=true "$@"
+}
 mkdir -p "$RUNS/v3"
 if [ ! -f "$RUNS/v3/model.safetensors" ]; then
     git archive "$V3_COMMIT" intercmdm_core/checkpoints/demo | tar -x -C "$RUNS/v3" --strip-components=3
@@ -85,8 +119,7 @@ fi
 #    (V5_STEPS=0 ships v4)
 if [ "$V5_STEPS" -gt 0 ]; then
     if [ ! -f "$RUNS/v5_dit/final/model.safetensors" ]; then
-    $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $FINAL --init $FINAL --out $RUNS/v5_dit \
-        --steps $V5_STEPS "${DIT_FLAGS[@]}" --set train.symmetric_own_captions=true
+    dit_stage $RUNS/v5_dit $FINAL $FINAL $V5_STEPS
     fi
     FINAL=$RUNS/v5_dit/final
 fi
@@ -100,32 +133,12 @@ V6_DEC_NOISE=${V6_DEC_NOISE:-0.6}
 V6_DEC_ACC=${V6_DEC_ACC:-0.3}
 V6_VAE_STEPS=${V6_VAE_STEPS:-1200}
 V6_TERMS=(--set train.vae_joint_weight=0.006 --set train.vae_foot_weight=0.03 --set train.vae_travel_weight=0.005)
-# a checkpoint with the DiT of the first and the VAE of the second: with_vae DIT_CKPT VAE_CKPT OUT
-with_vae() {
-    $PY - "$1" "$2" "$3" <<'PYEOF'
-import sys
-from intercmdm_core.checkpoint import replace_weights
-replace_weights(sys.argv[1], sys.argv[2], "vae", sys.argv[3])
-PYEOF
-}
-# stage 4's decoder stage (the decoder alone, for the DiT's samples): decoder_stage OUT INIT, by default
-# VAE_STEPS steps at the VAE flags' lr without a warm-up; decoder_stage OUT INIT STEPS LR WARMUP otherwise
-decoder_stage() {
-    $PY -m intercmdm_core train-vae --data cmu:$CMU --out "$1" --init "$2" --preset demo \
-        --steps ${3:-$VAE_STEPS} --ckpt-every 100 --log-every 10 --device auto --holdout "$HOLDOUT" \
-        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=$V6_DEC_ACC "${V6_TERMS[@]}" \
-        --set train.vae_decoder_only=true --set train.vae_latent_noise=$V6_DEC_NOISE \
-        --set train.vae_lr=${4:-0.0001} --set train.vae_warmup_steps=${5:-0}
-}
 if [ "$V6" -gt 0 ]; then
     if [ ! -f "$RUNS/v6_vae/final/model.safetensors" ]; then
-    $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v6_vae --init $FINAL --preset demo \
-        --steps $V6_VAE_STEPS --ckpt-every 200 --log-every 10 --device auto --holdout "$HOLDOUT" \
-        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=0.01 "${V6_TERMS[@]}"
+    vae_stage $RUNS/v6_vae $FINAL $V6_VAE_STEPS --ckpt-every 200 --set train.vae_acc_weight=0.01
     fi
     if [ ! -f "$RUNS/v6_dit/final/model.safetensors" ]; then
-    $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $RUNS/v6_vae/final --init $FINAL --out $RUNS/v6_dit \
-        --steps $V5_STEPS "${DIT_FLAGS[@]}" --set train.symmetric_own_captions=true
+    dit_stage $RUNS/v6_dit $RUNS/v6_vae/final $FINAL $V5_STEPS
     fi
     if [ ! -f "$RUNS/v6_dec/final/model.safetensors" ]; then
     decoder_stage $RUNS/v6_dec $RUNS/v6_vae/final
@@ -140,9 +153,7 @@ V7_STEPS=${V7_STEPS:-3600}
 V7_PAIRS=${V7_PAIRS:-3}
 if [ "$V7" -gt 0 ]; then
     if [ ! -f "$RUNS/v7_dit/final/model.safetensors" ]; then
-    $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $FINAL --init $FINAL --out $RUNS/v7_dit \
-        --steps $V7_STEPS "${DIT_FLAGS[@]}" --set train.symmetric_own_captions=true \
-        --set train.pairs_weight=$V7_PAIRS
+    dit_stage $RUNS/v7_dit $FINAL $FINAL $V7_STEPS --set train.pairs_weight=$V7_PAIRS
     fi
     FINAL=$RUNS/v7_dit/final
 fi
@@ -156,9 +167,7 @@ V8_PAIRS=${V8_PAIRS:-6}
 V8_BLEND=${V8_BLEND:-0.5}
 if [ "$V8" -gt 0 ]; then
     if [ ! -f "$RUNS/v8_dit/final/model.safetensors" ]; then
-    $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $FINAL --init $FINAL --out $RUNS/v8_dit \
-        --steps $V8_STEPS "${DIT_FLAGS[@]}" --holdout "$DIT_HOLDOUT" --set train.symmetric_own_captions=true \
-        --set train.pairs_weight=$V8_PAIRS
+    dit_stage $RUNS/v8_dit $FINAL $FINAL $V8_STEPS --holdout "$DIT_HOLDOUT" --set train.pairs_weight=$V8_PAIRS
     fi
     $PY - "$FINAL" "$RUNS/v8_dit/final" "$RUNS/v8" "$V8_BLEND" <<'PYEOF'
 import sys
@@ -182,9 +191,7 @@ V9_DIT_STEPS=${V9_DIT_STEPS:-1200}
 V9_DIT_PAIRS=${V9_DIT_PAIRS:-"6 2"}
 if [ "$V9" -gt 0 ]; then
     if [ ! -f "$RUNS/v9_vae/final/model.safetensors" ]; then
-    $PY -m intercmdm_core train-vae --data cmu:$CMU --out $RUNS/v9_vae --init $FINAL --preset demo \
-        --steps $V9_VAE_STEPS --ckpt-every 1000 --log-every 20 --device auto --holdout "$HOLDOUT" \
-        "${VAE_FLAGS[@]}" --set train.vae_acc_weight=0.01 "${V6_TERMS[@]}" \
+    vae_stage $RUNS/v9_vae $FINAL $V9_VAE_STEPS --ckpt-every 1000 --log-every 20 --set train.vae_acc_weight=0.01 \
         --set train.vae_lr=$V9_VAE_LR --set train.vae_warmup_steps=$V9_VAE_WARMUP
     fi
     INIT=$FINAL
@@ -192,8 +199,7 @@ if [ "$V9" -gt 0 ]; then
     for pw in $V9_DIT_PAIRS; do
         k=$((k + 1))
         if [ ! -f "$RUNS/v9_dit$k/final/model.safetensors" ]; then
-        $PY -m intercmdm_core train-dit --data cmu:$CMU --vae $RUNS/v9_vae/final --init $INIT --out $RUNS/v9_dit$k \
-            --steps $V9_DIT_STEPS "${DIT_FLAGS[@]}" --holdout "$DIT_HOLDOUT" --set train.symmetric_own_captions=true \
+        dit_stage $RUNS/v9_dit$k $RUNS/v9_vae/final $INIT $V9_DIT_STEPS --holdout "$DIT_HOLDOUT" \
             --set train.pairs_weight=$pw
         fi
         INIT=$RUNS/v9_dit$k/final
@@ -213,7 +219,8 @@ V9D_LR=${V9D_LR:-0.001}
 V9D_WARMUP=${V9D_WARMUP:-300}
 if [ "$V9D" -gt 0 ]; then
     if [ ! -f "$RUNS/v9d_dec/final/model.safetensors" ]; then
-    decoder_stage $RUNS/v9d_dec "$FINAL" $V9D_STEPS $V9D_LR $V9D_WARMUP
+    decoder_stage $RUNS/v9d_dec "$FINAL" $V9D_STEPS --set train.vae_lr=$V9D_LR \
+        --set train.vae_warmup_steps=$V9D_WARMUP
     fi
     with_vae "$FINAL" "$RUNS/v9d_dec/final" "$RUNS/v9d"
     FINAL=$RUNS/v9d
